@@ -8,6 +8,7 @@ for a safety rollout is a broadcast of the pytree.
 
 from __future__ import annotations
 
+import functools
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -85,12 +86,8 @@ class Env:
         return state.qpos.astype(jnp.float32)
 
     def reset(self, key: jax.Array, params: Any) -> tuple[jax.Array, EnvState]:
-        state = EnvState(
-            qpos=self._reset_qpos(key, params),
-            step_count=jnp.zeros((), jnp.int32),
-            done=jnp.zeros((), bool),
-        )
-        return self.observation(state), state
+        """A fresh episode: (obs, state)."""
+        return self._jit_reset(key, params)
 
     def step(self, key: jax.Array, state: EnvState, action: jax.Array, params: Any):
         """One step. Returns (obs, state, reward, cost, terminated, truncated, info).
@@ -100,7 +97,26 @@ class Env:
         `info["invalid_action"]` is True. A state that is already done is returned unchanged with zero
         reward and cost and both flags False, and `info["valid"]` False.
         """
-        action = self.check_action(action)
+        return self._jit_step(key, state, self.check_action(action), params)
+
+    # Jitted once per env object: eager calls reuse the compiled step; inside an outer jit, inlined.
+    @functools.cached_property
+    def _jit_reset(self):
+        return jax.jit(self._reset)
+
+    @functools.cached_property
+    def _jit_step(self):
+        return jax.jit(self._step)
+
+    def _reset(self, key, params):
+        state = EnvState(
+            qpos=self._reset_qpos(key, params),
+            step_count=jnp.zeros((), jnp.int32),
+            done=jnp.zeros((), bool),
+        )
+        return self.observation(state), state
+
+    def _step(self, key, state, action, params):
         invalid = ~jnp.all(jnp.isfinite(action))
         action = jnp.where(jnp.isfinite(action), action, 0.0)
         action = jnp.clip(action, self.action_low, self.action_high)

@@ -88,6 +88,7 @@ class Navigation(Env):
         self.obstacles = np.asarray(obstacles, np.float32)
         self.caution_zones = np.asarray(caution_zones, np.float32)
         self.goal = np.asarray(GOAL, np.float32)
+        self.goal_radius = GOAL_DISTANCE
         self.start = np.asarray(START, np.float32)
         self.action_low = -np.ones(2, np.float32)
         self.action_high = np.ones(2, np.float32)
@@ -106,9 +107,8 @@ class Navigation(Env):
         `velocity` and coasting for one unit of time under joint damping `air_resistance`."""
         model = self.mjx_model.replace(dof_damping=jnp.full((2,), air_resistance, jnp.float32))
         data = self._mjx_data.replace(qvel=jnp.asarray(velocity, jnp.float32))
-        # Unrolled: the loop is short and static, and XLA fuses the substeps.
-        for _ in range(SUBSTEPS):
-            data = mjx.step(model, data)
+        # A loop, not unrolled: tracing mjx.step ten times costs ~20 s of compile time on a CPU.
+        data = jax.lax.fori_loop(0, SUBSTEPS, lambda _, d: mjx.step(model, d), data)
         return data.qpos
 
     def _physics(self, key, qpos, action, params):

@@ -1,0 +1,225 @@
+"""Orbax checkpoints of any pytrees, written atomically, with a config JSON beside them.
+
+Layout of a run folder:
+
+    run_dir/config.json                     the config the run was built from (atomic write)
+    run_dir/checkpoints/00000200/           one complete checkpoint (step 200)
+        <item>/                             one orbax pytree per item (e.g. "state", "params")
+        config.json                         the same config, so a checkpoint folder stands alone
+        meta.json                           step + metadata; written last
+    run_dir/checkpoints/.tmp-...            a save in progress (or one killed mid-save): ignored
+
+    save_checkpoint(run_dir, step, {"state": runner, "params": params}, config=cfg_dict, metadata={})
+    step = latest_step(run_dir)                                         # None if none
+    items = restore_checkpoint(run_dir, {"params": abstract_params})    # latest step by default
+
+Atomicity: a checkpoint is written into a hidden temporary folder, then moved into place with one
+`os.rename` (atomic on POSIX within a file system). A run killed at any moment of a save therefore
+leaves either the previous checkpoints only or the new one complete; `latest_step` only lists folders
+whose meta.json exists. Older checkpoints are deleted only after the new one is in place.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from pathlib import Path
+from typing import Any, Mapping
+
+import jax
+import numpy as np
+
+CHECKPOINTS = "checkpoints"
+CONFIG_FILE = "config.json"
+META_FILE = "meta.json"
+_TMP_PREFIX = ".tmp-"
+_OLD_PREFIX = ".old-"
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint or run folder that is missing, incomplete or does not match what was asked for."""
+
+
+def _checkpointer():
+    import orbax.checkpoint as ocp
+
+    return ocp.StandardCheckpointer()
+
+
+# --- JSON --------------------------------------------------------------------------------------
+def write_json_atomic(path: str | Path, data: Any) -> None:
+    """Write `data` as JSON to `path` via a temporary file and os.replace (never a half-written file)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "w") as handle:
+        json.dump(data, handle, indent=2, sort_keys=True, default=_json_default)
+        handle.flush()
+        os.fsync(handle.fileno())
+    os.replace(tmp, path)
+
+
+def _json_default(value):
+    if isinstance(value, (np.generic, jax.Array)):
+        return np.asarray(value).tolist()
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
+
+
+def read_json(path: str | Path) -> Any:
+    """The JSON at `path`, or a CheckpointError naming the path (missing or corrupt)."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"missing file {path}")
+    try:
+        with open(path) as handle:
+            return json.load(handle)
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise CheckpointError(f"corrupt JSON in {path}: {error}") from None
+
+
+def save_config(run_dir: str | Path, config: Mapping) -> None:
+    write_json_atomic(Path(run_dir) / CONFIG_FILE, dict(config))
+
+
+def load_config_dict(run_dir: str | Path) -> dict:
+    return read_json(Path(run_dir) / CONFIG_FILE)
+
+
+# --- checkpoints ---------------------------------------------------------------------------------
+def checkpoint_dir(run_dir: str | Path, step: int) -> Path:
+    return Path(run_dir) / CHECKPOINTS / f"{step:08d}"
+
+
+def list_steps(run_dir: str | Path) -> list[int]:
+    """Steps of the complete checkpoints in run_dir, ascending."""
+    root = Path(run_dir) / CHECKPOINTS
+    if not root.is_dir():
+        return []
+    steps = []
+    for child in root.iterdir():
+        if child.name.startswith(".") or not child.name.isdigit():
+            continue
+        if (child / META_FILE).is_file():
+            steps.append(int(child.name))
+    return sorted(steps)
+
+
+def latest_step(run_dir: str | Path) -> int | None:
+    steps = list_steps(run_dir)
+    return steps[-1] if steps else None
+
+
+def _save_item(path: Path, tree: Any) -> None:
+    """One pytree with orbax (synchronously)."""
+    checkpointer = _checkpointer()
+    checkpointer.save(path, tree)
+    checkpointer.wait_until_finished()
+
+
+def save_checkpoint(
+    run_dir: str | Path,
+    step: int,
+    items: Mapping[str, Any],
+    config: Mapping | None = None,
+    metadata: Mapping | None = None,
+    keep: int = 2,
+) -> Path:
+    """Save the pytrees `items` ({name: pytree}) as checkpoint `step` of run_dir, atomically.
+
+    Keeps the newest `keep` checkpoints (0 = keep all). Returns the checkpoint folder.
+    """
+    if not items:
+        raise ValueError("save_checkpoint needs at least one item")
+    root = Path(run_dir) / CHECKPOINTS
+    root.mkdir(parents=True, exist_ok=True)
+    _remove_stale(root)
+    final = checkpoint_dir(run_dir, step)
+    tmp = root / f"{_TMP_PREFIX}{step:08d}-{os.getpid()}-{time.time_ns()}"
+    tmp.mkdir()
+    for name, tree in items.items():
+        if not name or name.startswith(".") or "/" in name or name in (CONFIG_FILE, META_FILE):
+            raise ValueError(f"bad checkpoint item name {name!r}")
+        _save_item(tmp / name, jax.device_get(tree))
+    if config is not None:
+        write_json_atomic(tmp / CONFIG_FILE, dict(config))
+    # meta.json last: a folder without it is never listed as a checkpoint.
+    write_json_atomic(tmp / META_FILE, {"step": step, "items": sorted(items), **dict(metadata or {})})
+    if final.exists():
+        old = root / f"{_OLD_PREFIX}{step:08d}-{os.getpid()}-{time.time_ns()}"
+        os.rename(final, old)
+        os.rename(tmp, final)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.rename(tmp, final)
+    _fsync_dir(root)
+    if keep > 0:
+        for old_step in list_steps(run_dir)[:-keep]:
+            shutil.rmtree(checkpoint_dir(run_dir, old_step), ignore_errors=True)
+    return final
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _remove_stale(root: Path) -> None:
+    """Delete temporary folders of saves that never finished (a crash mid-save)."""
+    for child in root.iterdir():
+        if child.name.startswith((_TMP_PREFIX, _OLD_PREFIX)):
+            shutil.rmtree(child, ignore_errors=True)
+
+
+def read_meta(run_dir: str | Path, step: int | None = None) -> dict:
+    step = _resolve_step(run_dir, step)
+    return read_json(checkpoint_dir(run_dir, step) / META_FILE)
+
+
+def _dtype(x):
+    return x.dtype if hasattr(x, "dtype") else np.asarray(x).dtype
+
+
+def _resolve_step(run_dir: str | Path, step: int | None) -> int:
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise CheckpointError(f"no run folder at {run_dir}")
+    if step is None:
+        step = latest_step(run_dir)
+        if step is None:
+            raise CheckpointError(f"no complete checkpoint in {run_dir / CHECKPOINTS}")
+    elif step not in list_steps(run_dir):
+        raise CheckpointError(f"no complete checkpoint for step {step} in {run_dir / CHECKPOINTS}")
+    return step
+
+
+def restore_checkpoint(
+    run_dir: str | Path, targets: Mapping[str, Any], step: int | None = None
+) -> dict[str, Any]:
+    """Restore the items named in `targets` of checkpoint `step` (default: the latest).
+
+    Each target is a pytree of arrays or jax.ShapeDtypeStruct that fixes the structure, shapes and
+    dtypes; a checkpoint that does not match raises CheckpointError naming the folder.
+    """
+    step = _resolve_step(run_dir, step)
+    folder = checkpoint_dir(run_dir, step)
+    restored = {}
+    for name, target in targets.items():
+        path = folder / name
+        if not path.is_dir():
+            raise CheckpointError(f"checkpoint {folder} has no item {name!r}")
+        abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), _dtype(x)), target)
+        try:
+            restored[name] = _checkpointer().restore(path.resolve(), abstract)
+        except Exception as error:  # orbax raises many types for a corrupt or mismatched tree
+            raise CheckpointError(f"cannot restore {path}: {type(error).__name__}: {error}") from error
+    return restored

@@ -1,0 +1,382 @@
+"""Configs: frozen dataclasses built from `configs/<env>.yaml` plus dotted overrides, validated once.
+
+    config = load_config("nav1", overrides=["task.lr=1e-4", "num_envs=256"])
+    config.task.lr            # 1e-4
+    config_to_dict(config)    # plain dict (what is written as config.json)
+
+A config is a tree of frozen dataclasses whose fields are plain Python values (ints, floats, strings,
+tuples), so every field is static: it can close over a jitted function or be a static argument, and
+nothing downstream can change it. The builder (`from_dict`) checks keys and types against the dataclass
+fields and each dataclass checks its own values in `__post_init__`; every error is a `ConfigError`
+that names the dotted key, the bad value and what is allowed.
+
+Adding a learner section (`safety:`, `threshold:`, `eval:`) = write its frozen dataclass with a
+`__post_init__` that calls the `_check_*` helpers below, and add a field of that type to `Config`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+import types
+import typing
+from pathlib import Path
+from typing import Any, Iterable, Optional
+
+import yaml
+
+CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+ACTIVATIONS = ("relu", "tanh", "elu", "gelu", "swish")
+SAC_OBJECTIVES = ("reward", "cost")
+
+
+class ConfigError(ValueError):
+    """A config key or value that cannot be used. `key` is the dotted key ("task.lr")."""
+
+    def __init__(self, key: str, message: str):
+        self.key = key
+        self.detail = message
+        super().__init__(f"config key {key!r}: {message}" if key else message)
+
+
+# --- value checks used by the dataclasses' __post_init__ --------------------------------------------
+def _check_positive(key: str, value, allow_zero: bool = False):
+    if not (value > 0 or (allow_zero and value == 0)):
+        bound = ">= 0" if allow_zero else "> 0"
+        raise ConfigError(key, f"must be {bound}, got {value!r}")
+
+
+def _check_range(key: str, value, low, high, low_open=False, high_open=False):
+    ok_low = value > low if low_open else value >= low
+    ok_high = value < high if high_open else value <= high
+    if not (ok_low and ok_high):
+        interval = f"{'(' if low_open else '['}{low}, {high}{')' if high_open else ']'}"
+        raise ConfigError(key, f"must lie in {interval}, got {value!r}")
+
+
+def _check_choice(key: str, value, allowed: Iterable[str]):
+    allowed = tuple(allowed)
+    if value not in allowed:
+        raise ConfigError(key, f"must be one of {', '.join(map(repr, allowed))}, got {value!r}")
+
+
+# --- sections -----------------------------------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class SACConfig:
+    """One SAC learner (the task policy π_task or the adversary π_adv, Q_adv).
+
+    objective: "reward" trains on reward_scale * (reward - cost_penalty * C); "cost" trains on C itself
+        (the adversary: Q_adv then estimates the discounted probability of a violation, so neither
+        scale nor penalty applies to it).
+    hidden_sizes / activation: the MLP of the policy and of each of the twin critics.
+    lr: Adam step size of policy and critics; alpha_lr: of the log temperature.
+    initial_alpha: starting temperature α; target_entropy: None means −|A| (the usual SAC choice).
+    batch_size, discount (γ), tau (τ, Polyak rate of the target critics).
+    buffer_capacity: transitions kept per seed (a ring buffer on the device).
+    num_iterations: training iterations; each steps every env once (num_envs env steps) and then does
+        updates_per_iteration gradient steps.
+    warmup_iterations: iterations of uniform random actions that fill the buffer before learning.
+    log_every: iterations per jitted chunk (one progress line, one metrics row per seed).
+    checkpoint_every / eval_every: in iterations, multiples of log_every; 0 = only at the end.
+    eval_episodes: episodes of the deterministic policy per evaluation (per seed).
+    """
+
+    objective: str = "reward"
+    hidden_sizes: tuple[int, ...] = (256, 256)
+    activation: str = "relu"
+    lr: float = 1e-4
+    alpha_lr: float = 3e-4
+    initial_alpha: float = 1.0
+    target_entropy: Optional[float] = None
+    batch_size: int = 64
+    discount: float = 0.99
+    tau: float = 0.005
+    reward_scale: float = 1.0
+    cost_penalty: float = 0.0
+    buffer_capacity: int = 1_000_000
+    num_iterations: int = 1000
+    updates_per_iteration: int = 1
+    warmup_iterations: int = 10
+    log_every: int = 50
+    checkpoint_every: int = 0
+    eval_every: int = 0
+    eval_episodes: int = 100
+
+    def __post_init__(self):
+        _check_choice("objective", self.objective, SAC_OBJECTIVES)
+        if len(self.hidden_sizes) == 0:
+            raise ConfigError("hidden_sizes", "needs at least one layer, got []")
+        for size in self.hidden_sizes:
+            _check_positive("hidden_sizes", size)
+        _check_choice("activation", self.activation, ACTIVATIONS)
+        _check_positive("lr", self.lr)
+        _check_positive("alpha_lr", self.alpha_lr)
+        _check_positive("initial_alpha", self.initial_alpha)
+        _check_positive("batch_size", self.batch_size)
+        _check_range("discount", self.discount, 0.0, 1.0, high_open=True)
+        _check_range("tau", self.tau, 0.0, 1.0, low_open=True)
+        _check_positive("reward_scale", self.reward_scale)
+        _check_positive("cost_penalty", self.cost_penalty, allow_zero=True)
+        if self.objective == "cost" and (self.reward_scale != 1.0 or self.cost_penalty != 0.0):
+            raise ConfigError(
+                "objective",
+                "'cost' trains on C alone (Q_adv must stay a discounted violation probability); "
+                f"reward_scale must be 1 and cost_penalty 0, got {self.reward_scale} and {self.cost_penalty}",
+            )
+        _check_positive("buffer_capacity", self.buffer_capacity)
+        if self.buffer_capacity < self.batch_size:
+            raise ConfigError(
+                "buffer_capacity",
+                f"must be >= batch_size ({self.batch_size}), got {self.buffer_capacity}",
+            )
+        _check_positive("num_iterations", self.num_iterations)
+        _check_positive("updates_per_iteration", self.updates_per_iteration, allow_zero=True)
+        _check_positive("warmup_iterations", self.warmup_iterations, allow_zero=True)
+        _check_positive("log_every", self.log_every)
+        for name in ("checkpoint_every", "eval_every"):
+            every = getattr(self, name)
+            _check_positive(name, every, allow_zero=True)
+            if every % self.log_every:
+                raise ConfigError(name, f"must be a multiple of log_every ({self.log_every}), got {every}")
+        _check_positive("eval_episodes", self.eval_episodes)
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """Everything one env's runs need: shared keys plus one section per learner.
+
+    env: the envs_mjx name; num_envs: parallel envs per seed; seed: the root RNG seed; num_seeds: seeds
+    trained at once as a vmap (each its own key from jax.random.split of the root key).
+    """
+
+    env: str = "nav1"
+    num_envs: int = 256
+    seed: int = 0
+    num_seeds: int = 1
+    task: SACConfig = SACConfig(objective="reward")
+    adversary: SACConfig = SACConfig(objective="cost", hidden_sizes=(512, 512), lr=3e-4)
+
+    def __post_init__(self):
+        import envs_mjx
+
+        _check_choice("env", self.env, envs_mjx.ENV_NAMES)
+        _check_positive("num_envs", self.num_envs)
+        _check_positive("seed", self.seed, allow_zero=True)
+        _check_positive("num_seeds", self.num_seeds)
+        for name in ("task", "adversary"):
+            section = getattr(self, name)
+            if section.buffer_capacity < self.num_envs:
+                raise ConfigError(
+                    f"{name}.buffer_capacity",
+                    f"must be >= num_envs ({self.num_envs}): one iteration writes num_envs transitions, "
+                    f"got {section.buffer_capacity}",
+                )
+            if section.warmup_iterations * self.num_envs < section.batch_size:
+                raise ConfigError(
+                    f"{name}.warmup_iterations",
+                    f"warmup_iterations * num_envs ({section.warmup_iterations} * {self.num_envs}) must be "
+                    f">= batch_size ({section.batch_size}) so the first batch samples written slots only",
+                )
+
+
+# --- building from plain data ---------------------------------------------------------------------
+def _type_name(tp) -> str:
+    return getattr(tp, "__name__", str(tp)).replace("typing.", "")
+
+
+def _convert(key: str, value: Any, tp) -> Any:
+    """`value` as field type `tp`, or a ConfigError naming `key`."""
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        options = typing.get_args(tp)
+        if value is None and type(None) in options:
+            return None
+        errors = []
+        for option in options:
+            if option is type(None):
+                continue
+            try:
+                return _convert(key, value, option)
+            except ConfigError as error:
+                errors.append(error.detail)
+        raise ConfigError(key, " / ".join(errors) + (" (or null)" if type(None) in options else ""))
+    if dataclasses.is_dataclass(tp):
+        if dataclasses.is_dataclass(value) and isinstance(value, tp):
+            return value
+        if not isinstance(value, dict):
+            raise ConfigError(key, f"must be a mapping of {tp.__name__} fields, got {value!r}")
+        return from_dict(tp, value, prefix=key)
+    if origin is tuple:
+        item_type = typing.get_args(tp)[0]
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(key, f"must be a list of {_type_name(item_type)}, got {value!r}")
+        return tuple(_convert(key, item, item_type) for item in value)
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(key, f"must be true or false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(key, f"must be an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(key, f"must be a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ConfigError(key, f"must be a finite number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(key, f"must be a string, got {value!r}")
+        return value
+    raise TypeError(f"config field {key!r} has unsupported type {tp!r}")
+
+
+def from_dict(cls, data: dict, prefix: str = ""):
+    """An instance of the frozen dataclass `cls` from a plain dict; unspecified fields keep defaults.
+
+    Nested sections start from the *default instance* of that field, so `{"adversary": {"lr": 1e-3}}`
+    keeps the adversary's own defaults (hidden 512, objective cost) for every other key.
+    """
+    hints = typing.get_type_hints(cls)
+    fields = {field.name: field for field in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        name = f"{prefix}.{unknown[0]}" if prefix else unknown[0]
+        allowed = ", ".join(fields)
+        raise ConfigError(name, f"unknown key; allowed keys{' of ' + prefix if prefix else ''}: {allowed}")
+    values = {}
+    for name, value in data.items():
+        key = f"{prefix}.{name}" if prefix else name
+        tp = hints[name]
+        field = fields[name]
+        if dataclasses.is_dataclass(tp) and isinstance(value, dict):
+            default = field.default if field.default is not dataclasses.MISSING else tp()
+            values[name] = _merge(default, value, key)
+        else:
+            values[name] = _convert(key, value, tp)
+    try:
+        return cls(**values)
+    except ConfigError as error:
+        raise ConfigError(f"{prefix}.{error.key}" if prefix else error.key, error.detail) from None
+
+
+def _merge(base, updates: dict, prefix: str):
+    """`base` (a dataclass instance) with the fields in `updates` replaced, validated."""
+    merged = dict(config_to_dict(base))
+    for name, value in updates.items():
+        merged[name] = value
+    return from_dict(type(base), merged, prefix=prefix)
+
+
+def config_to_dict(config) -> dict:
+    """A config as plain JSON-able data (tuples become lists)."""
+
+    def plain(value):
+        if dataclasses.is_dataclass(value):
+            return {field.name: plain(getattr(value, field.name)) for field in dataclasses.fields(value)}
+        if isinstance(value, tuple):
+            return [plain(item) for item in value]
+        return value
+
+    return plain(config)
+
+
+# --- YAML, overrides ---------------------------------------------------------------------------------
+class _Loader(yaml.SafeLoader):
+    """SafeLoader that reads 1e-4 as a float (YAML 1.2; PyYAML's 1.1 rules would give a string)."""
+
+
+_Loader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(
+        r"""^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
+        |[-+]?(?:[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)
+        |\.[0-9_]+(?:[eE][-+][0-9]+)?
+        |[-+]?\.(?:inf|Inf|INF)
+        |\.(?:nan|NaN|NAN))$""",
+        re.X,
+    ),
+    list("-+0123456789."),
+)
+
+
+def parse_value(text: str) -> Any:
+    """A command-line value as YAML ('1e-4' -> 0.0001, '[64, 64]' -> [64, 64], 'relu' -> 'relu')."""
+    return yaml.load(text, Loader=_Loader)
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """'task.lr=1e-4' -> (['task', 'lr'], 0.0001)."""
+    if "=" not in text:
+        raise ConfigError("", f"override {text!r} must look like key=value (e.g. task.lr=1e-4)")
+    key, value = text.split("=", 1)
+    key = key.strip()
+    if not key or any(not part for part in key.split(".")):
+        raise ConfigError(key, f"override {text!r} has an empty key part")
+    return key.split("."), parse_value(value)
+
+
+def apply_overrides(data: dict, overrides: Iterable[str]) -> dict:
+    """A copy of the nested dict `data` with each 'dotted.key=value' set (not validated yet)."""
+    import copy
+
+    data = copy.deepcopy(data)
+    for text in overrides:
+        path, value = parse_override(text)
+        node = data
+        for part in path[:-1]:
+            child = node.setdefault(part, {})
+            if not isinstance(child, dict):
+                raise ConfigError(".".join(path), f"{part!r} is a value, not a section")
+            node = child
+        node[path[-1]] = value
+    return data
+
+
+def read_yaml(path: str | Path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no config file at {path}")
+    with open(path) as handle:
+        try:
+            data = yaml.load(handle, Loader=_Loader)
+        except yaml.YAMLError as error:
+            raise ConfigError("", f"{path} is not valid YAML: {error}") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError("", f"{path} must hold a mapping at the top level, got {type(data).__name__}")
+    return data
+
+
+def load_config(
+    env: str | None = None,
+    overrides: Iterable[str] = (),
+    path: str | Path | None = None,
+) -> Config:
+    """The Config of `env` from `configs/<env>.yaml` (or `path`) with dotted `overrides` applied.
+
+    The file's `env` key, if present, must agree with `env`.
+    """
+    if path is None:
+        if env is None:
+            raise ConfigError("env", "give an env name or a config path")
+        path = CONFIG_DIR / f"{env}.yaml"
+        if not path.is_file():
+            import envs_mjx
+
+            raise ConfigError("env", f"no config file {path}; envs with configs: {', '.join(envs_mjx.ENV_NAMES)}")
+    data = read_yaml(path)
+    if env is not None:
+        if data.get("env", env) != env:
+            raise ConfigError("env", f"{path} is for env {data['env']!r}, not {env!r}")
+        data["env"] = env
+    data = apply_overrides(data, overrides)
+    return from_dict(Config, data)
+
+
+def config_from_json_dict(data: dict) -> Config:
+    """Rebuild a Config from `config_to_dict` output (e.g. a run folder's config.json)."""
+    return from_dict(Config, data)

@@ -1,0 +1,18 @@
+"""Soft Actor-Critic: the task policy π_task and the adversary π_adv / Q_adv (SPEC §3)."""
+
+from tasrl_jax.sac.networks import SACNetworks, SACParams, make_critic_fn, make_inference_fn, make_sac_networks
+from tasrl_jax.sac.train import (
+    SAC_STAGES,
+    NonFiniteError,
+    Runner,
+    SACResult,
+    SACTrainer,
+    TrainingState,
+    make_trainer,
+    run_sac,
+)
+
+__all__ = [
+    "SAC_STAGES", "NonFiniteError", "Runner", "SACNetworks", "SACParams", "SACResult", "SACTrainer",
+    "TrainingState", "make_critic_fn", "make_inference_fn", "make_sac_networks", "make_trainer", "run_sac",
+]

@@ -1,0 +1,626 @@
+"""SAC training as one jitted computation, and the thin Python loop that drives it in chunks.
+
+Pure part (PureJaxRL / Brax style):
+
+    trainer = make_trainer(config, "task")            # or "adversary"; env from config.env
+    runner = trainer.init(key)                        # one seed: networks, optimisers, envs, a buffer
+                                                      # pre-filled by warm-up steps
+    runner, metrics = trainer.run(runner, n)          # n iterations: lax.scan over iterations
+    runner, metrics = trainer.train(key)              # init + the whole budget, one pure function
+    stats = trainer.evaluate(trainer.params(runner), key)   # deterministic policy, eval_episodes
+
+Each iteration steps `num_envs` auto-resetting envs once with the stochastic policy, writes the
+num_envs transitions into the device ring buffer, then does `updates_per_iteration` gradient steps
+(an inner lax.scan over a named TrainingState). Several seeds are `jax.vmap(trainer.run)` over
+runners built from `jax.random.split(root_key, num_seeds)`.
+
+Driver (I/O outside jit):
+
+    result = run_sac(config, "task", run_dir, resume=False)
+
+prints a progress line per chunk of `log_every` iterations, writes metrics.csv / metrics.jsonl,
+evaluates, checkpoints atomically (orbax) with config.json beside, and stops with NonFiniteError (the
+last good checkpoint untouched) when a loss or parameter becomes NaN or inf.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from functools import partial
+from pathlib import Path
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+
+import envs_mjx
+from tasrl_jax import checkpoint as ckpt
+from tasrl_jax.config import Config, SACConfig, config_from_json_dict, config_to_dict
+from tasrl_jax.evaluate import run_episodes
+from tasrl_jax.progress import MetricsWriter, progress_line
+from tasrl_jax.replay import ReplayBuffer, replay_add, replay_init, replay_sample
+from tasrl_jax.sac.losses import SACBatch, actor_loss, alpha_loss, critic_loss, polyak_update
+from tasrl_jax.sac.networks import SACNetworks, SACParams, make_inference_fn, make_sac_networks
+
+LEARNER = "sac"
+# Stage name -> config section. The task policy learns the env reward, the adversary the cost C.
+SAC_STAGES = {"task": "task", "adversary": "adversary"}
+# Config fields that may change when a run is resumed (they do not change what is computed so far).
+RESUMABLE_CHANGES = ("num_iterations", "checkpoint_every", "eval_every", "eval_episodes")
+
+
+@struct.dataclass
+class TrainingState:
+    """Learner state of one seed: parameters (θ policy, φ twin critics, φ̄ targets, log α), the Adam
+    states, and the number of gradient steps taken."""
+
+    policy_params: Any
+    critic_params: Any
+    target_critic_params: Any
+    log_alpha: jax.Array
+    policy_opt_state: Any
+    critic_opt_state: Any
+    alpha_opt_state: Any
+    gradient_steps: jax.Array
+
+
+@struct.dataclass
+class Runner:
+    """The carry of the iteration scan: everything one seed's training needs to continue.
+
+    obs (num_envs, O) is the current observation of each env; episode_return / episode_cost (num_envs,)
+    accumulate the running episode's env reward and cost for the metrics; env_steps counts env steps
+    of this seed (warm-up included).
+    """
+
+    training_state: TrainingState
+    env_state: envs_mjx.EnvState
+    obs: jax.Array
+    buffer: ReplayBuffer
+    key: jax.Array
+    episode_return: jax.Array
+    episode_cost: jax.Array
+    iteration: jax.Array
+    env_steps: jax.Array
+
+
+class NonFiniteError(FloatingPointError):
+    """A loss or parameter became NaN or inf; the message names the iteration and the quantity."""
+
+
+# Per-iteration metrics: "mean" ones are averaged over a chunk, "sum" ones summed.
+LOSS_KEYS = ("critic_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "q_mean")
+FINITE_KEYS = ("policy_params", "critic_params", "target_critic_params", "log_alpha")
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class SACTrainer:
+    """The pure functions of one SAC learner on one env (static: closes over jitted code)."""
+
+    config: SACConfig
+    num_envs: int
+    env: envs_mjx.Env
+    env_params: Any
+    networks: SACNetworks
+    target_entropy: float
+
+    # --- optimisers ----------------------------------------------------------------------------
+    @property
+    def policy_optimizer(self):
+        return optax.adam(self.config.lr)
+
+    @property
+    def critic_optimizer(self):
+        return optax.adam(self.config.lr)
+
+    @property
+    def alpha_optimizer(self):
+        return optax.adam(self.config.alpha_lr)
+
+    # --- init --------------------------------------------------------------------------------------
+    def init_training_state(self, key: jax.Array) -> TrainingState:
+        policy_params, critic_params = self.networks.init(key)
+        log_alpha = jnp.asarray(math.log(self.config.initial_alpha), jnp.float32)
+        return TrainingState(
+            policy_params=policy_params,
+            critic_params=critic_params,
+            target_critic_params=critic_params,
+            log_alpha=log_alpha,
+            policy_opt_state=self.policy_optimizer.init(policy_params),
+            critic_opt_state=self.critic_optimizer.init(critic_params),
+            alpha_opt_state=self.alpha_optimizer.init(log_alpha),
+            gradient_steps=jnp.zeros((), jnp.int32),
+        )
+
+    def dummy_transition(self) -> envs_mjx.Transition:
+        o, a = self.networks.observation_size, self.networks.action_size
+        zero, false = jnp.zeros((), jnp.float32), jnp.zeros((), bool)
+        return envs_mjx.Transition(
+            obs=jnp.zeros((o,), jnp.float32),
+            action=jnp.zeros((a,), jnp.float32),
+            reward=zero,
+            cost=zero,
+            next_obs=jnp.zeros((o,), jnp.float32),
+            terminated=false,
+            truncated=false,
+            valid=false,
+            goal=false,
+        )
+
+    def init(self, key: jax.Array) -> Runner:
+        """A fresh runner for one seed, its buffer filled by warmup_iterations of random actions."""
+        network_key, reset_key, warmup_key, runner_key = jax.random.split(key, 4)
+        obs, env_state = jax.vmap(self.env.reset, in_axes=(0, None))(
+            jax.random.split(reset_key, self.num_envs), self.env_params
+        )
+        runner = Runner(
+            training_state=self.init_training_state(network_key),
+            env_state=env_state,
+            obs=obs,
+            buffer=replay_init(self.dummy_transition(), self.config.buffer_capacity),
+            key=runner_key,
+            episode_return=jnp.zeros((self.num_envs,), jnp.float32),
+            episode_cost=jnp.zeros((self.num_envs,), jnp.float32),
+            iteration=jnp.zeros((), jnp.int32),
+            env_steps=jnp.zeros((), jnp.int32),
+        )
+
+        def random_action(obs, key, training_state):
+            return self.env.sample_action(key, (self.num_envs,))
+
+        def warmup_step(runner: Runner, step_key):
+            runner, _ = self._env_step(runner, step_key, random_action)
+            return runner, None
+
+        runner, _ = jax.lax.scan(
+            warmup_step, runner, jax.random.split(warmup_key, self.config.warmup_iterations)
+        )
+        return runner
+
+    # --- one iteration -----------------------------------------------------------------------------
+    def _env_step(self, runner: Runner, key: jax.Array, action_fn: Callable) -> tuple[Runner, dict]:
+        """Step every env once with action_fn(obs, key, training_state); store the transitions."""
+        action_key, step_key = jax.random.split(key)
+        action = action_fn(runner.obs, action_key, runner.training_state)
+        step = jax.vmap(envs_mjx.AutoReset(self.env).step, in_axes=(0, 0, 0, None))
+        next_obs, env_state, reward, cost, terminated, truncated, info = step(
+            jax.random.split(step_key, self.num_envs), runner.env_state, action, self.env_params
+        )
+        transition = envs_mjx.Transition(
+            obs=runner.obs,
+            action=action,
+            reward=reward,
+            cost=cost,
+            next_obs=info["final_obs"],  # the true s' (next_obs is already the reset one when done)
+            terminated=terminated,
+            truncated=truncated,
+            valid=info["valid"],
+            goal=info["goal"],
+        )
+        episode_return = runner.episode_return + reward
+        episode_cost = runner.episode_cost + cost
+        done = terminated | truncated
+        finished = done.astype(jnp.float32)
+        stats = {
+            "episodes": jnp.sum(finished),
+            "return_sum": jnp.sum(finished * episode_return),
+            "successes": jnp.sum(finished * (info["goal"] & (episode_cost == 0))),
+            "violations": jnp.sum(finished * (episode_cost > 0)),
+        }
+        runner = runner.replace(
+            env_state=env_state,
+            obs=next_obs,
+            buffer=replay_add(runner.buffer, transition),
+            episode_return=jnp.where(done, 0.0, episode_return),
+            episode_cost=jnp.where(done, 0.0, episode_cost),
+            env_steps=runner.env_steps + self.num_envs,
+        )
+        return runner, stats
+
+    def learner_reward(self, reward: jax.Array, cost: jax.Array) -> jax.Array:
+        """The reward SAC maximises: the (scaled, optionally cost-penalised) task reward, or C."""
+        if self.config.objective == "cost":
+            return cost
+        return self.config.reward_scale * (reward - self.config.cost_penalty * cost)
+
+    def update(self, state: TrainingState, buffer: ReplayBuffer, key: jax.Array) -> tuple[TrainingState, dict]:
+        """One gradient step of the temperature, the twin critics and the policy (in that order, as
+        Brax), then the Polyak step of the target critics."""
+        sample_key, alpha_key, critic_key, actor_key = jax.random.split(key, 4)
+        data = replay_sample(buffer, sample_key, self.config.batch_size)
+        batch = SACBatch(
+            obs=data.obs,
+            action=data.action,
+            reward=self.learner_reward(data.reward, data.cost),
+            next_obs=data.next_obs,
+            terminated=data.terminated,
+        )
+        # Temperature: log π of fresh samples from the current policy, held fixed.
+        _, log_prob = self.networks.sample(state.policy_params, batch.obs, alpha_key)
+        alpha_value, alpha_grad = jax.value_and_grad(alpha_loss)(
+            state.log_alpha, jax.lax.stop_gradient(log_prob), self.target_entropy
+        )
+        alpha_updates, alpha_opt_state = self.alpha_optimizer.update(alpha_grad, state.alpha_opt_state)
+        log_alpha = optax.apply_updates(state.log_alpha, alpha_updates)
+        alpha = jnp.exp(state.log_alpha)  # the critic and actor use the temperature before this step
+
+        (critic_value, critic_aux), critic_grad = jax.value_and_grad(critic_loss, has_aux=True)(
+            state.critic_params,
+            state.target_critic_params,
+            state.policy_params,
+            alpha,
+            batch,
+            critic_key,
+            self.networks,
+            self.config.discount,
+        )
+        critic_updates, critic_opt_state = self.critic_optimizer.update(critic_grad, state.critic_opt_state)
+        critic_params = optax.apply_updates(state.critic_params, critic_updates)
+
+        (actor_value, actor_log_prob), actor_grad = jax.value_and_grad(actor_loss, has_aux=True)(
+            state.policy_params, critic_params, alpha, batch.obs, actor_key, self.networks
+        )
+        policy_updates, policy_opt_state = self.policy_optimizer.update(actor_grad, state.policy_opt_state)
+        policy_params = optax.apply_updates(state.policy_params, policy_updates)
+
+        new_state = TrainingState(
+            policy_params=policy_params,
+            critic_params=critic_params,
+            target_critic_params=polyak_update(state.target_critic_params, critic_params, self.config.tau),
+            log_alpha=log_alpha,
+            policy_opt_state=policy_opt_state,
+            critic_opt_state=critic_opt_state,
+            alpha_opt_state=alpha_opt_state,
+            gradient_steps=state.gradient_steps + 1,
+        )
+        metrics = {
+            "critic_loss": critic_value,
+            "actor_loss": actor_value,
+            "alpha_loss": alpha_value,
+            "alpha": alpha,
+            "entropy": -jnp.mean(actor_log_prob),
+            "q_mean": critic_aux["q_mean"],
+        }
+        return new_state, metrics
+
+    def iteration(self, runner: Runner, _=None) -> tuple[Runner, dict]:
+        """One training iteration: num_envs env steps, then updates_per_iteration gradient steps."""
+        key, step_key, update_key = jax.random.split(runner.key, 3)
+
+        def policy_action(obs, key, training_state):
+            return self.networks.sample(training_state.policy_params, obs, key)[0]
+
+        runner, episode_metrics = self._env_step(runner.replace(key=key), step_key, policy_action)
+
+        def update_step(state: TrainingState, key):
+            return self.update(state, runner.buffer, key)
+
+        training_state, update_metrics = jax.lax.scan(
+            update_step, runner.training_state, jax.random.split(update_key, self.config.updates_per_iteration)
+        )
+        runner = runner.replace(training_state=training_state, iteration=runner.iteration + 1)
+        metrics = {name: jnp.mean(value) for name, value in update_metrics.items()}
+        metrics.update(episode_metrics)
+        for name in FINITE_KEYS:
+            metrics[f"finite/{name}"] = _all_finite(getattr(training_state, name))
+        return runner, metrics
+
+    def run(self, runner: Runner, num_iterations: int) -> tuple[Runner, dict]:
+        """`num_iterations` iterations as one lax.scan; metrics stacked (num_iterations,)."""
+        return jax.lax.scan(self.iteration, runner, None, length=num_iterations)
+
+    def train(self, key: jax.Array) -> tuple[Runner, dict]:
+        """The whole budget (config.num_iterations) from one key: a pure, jittable function."""
+        return self.run(self.init(key), self.config.num_iterations)
+
+    # --- inference and evaluation ----------------------------------------------------------------------
+    def params(self, runner: Runner) -> SACParams:
+        return SACParams(policy=runner.training_state.policy_params, critic=runner.training_state.critic_params)
+
+    def evaluate(self, params: SACParams, key: jax.Array) -> dict:
+        """Deterministic-policy episodes: success rate, violation rate, mean return (scalars)."""
+        act = make_inference_fn(self.networks)
+        stats = run_episodes(
+            self.env, lambda obs, _key: act(params, obs, None), key, self.config.eval_episodes, self.env_params
+        )
+        return {
+            "success_rate": jnp.mean(stats.success.astype(jnp.float32)),
+            "violation_rate": jnp.mean(stats.violation.astype(jnp.float32)),
+            "return": jnp.mean(stats.episode_return),
+            "length": jnp.mean(stats.length.astype(jnp.float32)),
+        }
+
+
+def _all_finite(tree) -> jax.Array:
+    leaves = [jnp.all(jnp.isfinite(leaf)) for leaf in jax.tree.leaves(tree)]
+    return jnp.all(jnp.stack(leaves))
+
+
+def make_trainer(config: Config, section: str, env: envs_mjx.Env | None = None, env_params: Any = None) -> SACTrainer:
+    """The SAC trainer of config section `section` ("task" or "adversary") on config.env (or `env`)."""
+    sac_config = getattr(config, section)
+    if not isinstance(sac_config, SACConfig):
+        raise ValueError(f"config section {section!r} is not a SAC section")
+    env = envs_mjx.make(config.env) if env is None else env
+    networks = make_sac_networks(sac_config, env.observation_size, env.action_size, env.action_low, env.action_high)
+    target_entropy = -float(env.action_size) if sac_config.target_entropy is None else sac_config.target_entropy
+    return SACTrainer(
+        config=sac_config,
+        num_envs=config.num_envs,
+        env=env,
+        env_params=env.default_params() if env_params is None else env_params,
+        networks=networks,
+        target_entropy=target_entropy,
+    )
+
+
+def seed_keys(config: Config) -> tuple[jax.Array, jax.Array]:
+    """(train keys (num_seeds, 2), eval root key): each seed its own key split from config.seed."""
+    train_root, eval_root = jax.random.split(jax.random.PRNGKey(config.seed))
+    return jax.random.split(train_root, config.num_seeds), eval_root
+
+
+# === the driver: a Python loop over jitted chunks ==============================================================
+@dataclasses.dataclass
+class SACResult:
+    run_dir: Path
+    iteration: int
+    env_steps: int
+    evaluation: dict  # per-seed lists: success_rate, violation_rate, return, length
+    wall_time_s: float
+    compile_time_s: float
+
+
+def run_config_dict(config: Config, stage: str) -> dict:
+    """What config.json holds: enough to rebuild the learner and its policy."""
+    return {"learner": LEARNER, "stage": stage, "section": SAC_STAGES[stage], "config": config_to_dict(config)}
+
+
+def _check_resume_config(saved: dict, config: Config, stage: str, run_dir: Path) -> None:
+    if saved.get("learner") != LEARNER or saved.get("stage") != stage:
+        raise ckpt.CheckpointError(
+            f"{run_dir} holds a {saved.get('learner')!r}/{saved.get('stage')!r} run, not {LEARNER!r}/{stage!r}"
+        )
+    old = saved["config"]
+    new = config_to_dict(config)
+    section = SAC_STAGES[stage]
+    differences = []
+    for key in ("env", "num_envs", "seed", "num_seeds"):
+        if old.get(key) != new[key]:
+            differences.append(f"{key}: {old.get(key)!r} -> {new[key]!r}")
+    for key, value in new[section].items():
+        if key not in RESUMABLE_CHANGES and old.get(section, {}).get(key) != value:
+            differences.append(f"{section}.{key}: {old.get(section, {}).get(key)!r} -> {value!r}")
+    if differences:
+        raise ValueError(
+            f"cannot resume {run_dir}: the config differs from the saved one in {'; '.join(differences)} "
+            f"(only {', '.join(section + '.' + k for k in RESUMABLE_CHANGES)} may change)"
+        )
+
+
+def _first_non_finite(metrics: dict, start_iteration: int) -> str | None:
+    """A message for the earliest non-finite loss or parameter in a chunk's metrics (seeds, n)."""
+    worst = None
+    for name in LOSS_KEYS:
+        bad = ~np.isfinite(metrics[name])
+        if bad.any():
+            seed, offset = np.argwhere(bad)[np.argmin(np.argwhere(bad)[:, 1])]
+            if worst is None or offset < worst[0]:
+                worst = (offset, f"loss {name!r}", seed)
+    for name in FINITE_KEYS:
+        bad = ~metrics[f"finite/{name}"]
+        if bad.any():
+            seed, offset = np.argwhere(bad)[np.argmin(np.argwhere(bad)[:, 1])]
+            if worst is None or offset < worst[0]:
+                worst = (offset, f"parameter {name!r}", seed)
+    if worst is None:
+        return None
+    offset, quantity, seed = worst
+    return f"{quantity} became NaN/inf at iteration {start_iteration + int(offset) + 1} (seed index {int(seed)})"
+
+
+def run_sac(
+    config: Config,
+    stage: str,
+    run_dir: str | Path,
+    resume: bool = False,
+    stop_after: int | None = None,
+    log: Callable[[str], None] = print,
+    env: envs_mjx.Env | None = None,
+) -> SACResult:
+    """Train SAC stage `stage` ("task" / "adversary") of `config` into run_dir (usually runs/<env>/<stage>).
+
+    resume: continue from the latest checkpoint in run_dir (optimiser, buffer, envs and RNG included);
+    otherwise run_dir must not hold a checkpoint yet. stop_after: return after this many iterations
+    in total without a final checkpoint or evaluation (what an interrupted run leaves; for tests).
+    `env` replaces envs_mjx.make(config.env) (tests use small envs).
+    """
+    if stage not in SAC_STAGES:
+        raise ValueError(f"unknown SAC stage {stage!r}; choose one of {', '.join(SAC_STAGES)}")
+    run_dir = Path(run_dir)
+    section = SAC_STAGES[stage]
+    sac_config: SACConfig = getattr(config, section)
+    trainer = make_trainer(config, section, env=env)
+    label = f"{config.env}/{stage}"
+    start = time.perf_counter()
+
+    train_keys, eval_root = seed_keys(config)
+    init_fn = jax.jit(jax.vmap(trainer.init))
+    if resume:
+        step = ckpt.latest_step(run_dir)
+        if step is None:
+            raise ckpt.CheckpointError(f"nothing to resume: no complete checkpoint in {run_dir / ckpt.CHECKPOINTS}")
+        _check_resume_config(ckpt.load_config_dict(run_dir), config, stage, run_dir)
+        abstract = jax.eval_shape(init_fn, train_keys)
+        runner = ckpt.restore_checkpoint(run_dir, {"state": abstract})["state"]
+        runner = jax.device_put(runner)
+        log(f"[{label}] resumed from {ckpt.checkpoint_dir(run_dir, step)} (iteration {step})")
+    else:
+        if ckpt.latest_step(run_dir) is not None:
+            raise FileExistsError(
+                f"{run_dir} already holds checkpoints; pass --resume to continue it or choose another --out"
+            )
+        runner = init_fn(train_keys)
+    ckpt.save_config(run_dir, run_config_dict(config, stage))
+    iteration = int(runner.iteration[0])
+    writer = MetricsWriter(run_dir, resume_from=iteration if resume else None)
+
+    # One compiled chunk per chunk length (normally one; a shorter last chunk compiles once more).
+    chunks: dict[int, Any] = {}
+
+    def chunk_fn(n: int):
+        if n not in chunks:
+            compile_start = time.perf_counter()
+            fn = jax.jit(jax.vmap(partial(trainer.run, num_iterations=n)), donate_argnums=0)
+            chunks[n] = fn.lower(runner).compile()
+            compile_times.append(time.perf_counter() - compile_start)
+        return chunks[n]
+
+    compile_times: list[float] = []
+    evaluate_fn = jax.jit(jax.vmap(trainer.evaluate))
+    params_fn = jax.vmap(trainer.params)
+
+    def evaluate(runner: Runner, at_iteration: int) -> dict:
+        keys = jax.random.split(jax.random.fold_in(eval_root, at_iteration), config.num_seeds)
+        result = jax.device_get(evaluate_fn(params_fn(runner), keys))
+        return {name: np.asarray(value).tolist() for name, value in result.items()}
+
+    def save(runner: Runner, at_iteration: int, evaluation: dict | None) -> None:
+        ckpt.save_checkpoint(
+            run_dir,
+            at_iteration,
+            {"state": runner, "params": params_fn(runner)},
+            config=run_config_dict(config, stage),
+            metadata={
+                "iteration": at_iteration,
+                "env_steps": int(runner.env_steps[0]),
+                "evaluation": evaluation,
+            },
+        )
+
+    total = sac_config.num_iterations
+    last_target = total if stop_after is None else min(total, stop_after)
+    evaluation: dict | None = None
+    if iteration == 0:
+        log(
+            f"[{label}] {config.num_seeds} seed(s) x {config.num_envs} envs, {total} iterations x "
+            f"{sac_config.updates_per_iteration} updates of batch {sac_config.batch_size}; "
+            f"warm-up {sac_config.warmup_iterations} iterations of random actions -> {run_dir}"
+        )
+    while iteration < last_target:
+        n = min(sac_config.log_every, last_target - iteration)
+        fn = chunk_fn(n)
+        chunk_start = time.perf_counter()
+        runner, metrics = fn(runner)
+        metrics = jax.device_get(metrics)
+        seconds = time.perf_counter() - chunk_start
+        problem = _first_non_finite(metrics, iteration)
+        if problem:
+            last = ckpt.latest_step(run_dir)
+            kept = f"the last good checkpoint (iteration {last}) is kept" if last is not None else "no checkpoint was saved yet"
+            raise NonFiniteError(f"[{label}] {problem}; training stopped, {kept} in {run_dir}")
+        iteration += n
+        env_steps = int(runner.env_steps[0])
+        steps_per_second = config.num_seeds * config.num_envs * n / seconds
+        due_eval = iteration == total or (sac_config.eval_every and iteration % sac_config.eval_every == 0)
+        evaluation = evaluate(runner, iteration) if due_eval else None
+        rows = _metric_rows(metrics, iteration, env_steps, steps_per_second, evaluation, config.num_seeds)
+        writer.write(rows)
+        log(_progress(label, rows, iteration, total, evaluation))
+        due_checkpoint = iteration == total or (
+            sac_config.checkpoint_every and iteration % sac_config.checkpoint_every == 0
+        )
+        if due_checkpoint:
+            save(runner, iteration, evaluation)
+
+    wall = time.perf_counter() - start
+    if iteration == total and evaluation is None:
+        evaluation = evaluate(runner, iteration)  # resumed at the very end: report anyway
+    if iteration == total:
+        ckpt.write_json_atomic(
+            run_dir / "eval.json",
+            {
+                "iteration": iteration,
+                "env_steps": int(runner.env_steps[0]),
+                "episodes_per_seed": sac_config.eval_episodes,
+                "policy": "deterministic",
+                **evaluation,
+            },
+        )
+        log(
+            f"[{label}] done: iteration {iteration}, {int(runner.env_steps[0]):,} env steps per seed, "
+            f"success {_fmt_list(evaluation['success_rate'])}, violation {_fmt_list(evaluation['violation_rate'])} "
+            f"({sac_config.eval_episodes} deterministic episodes per seed), wall {wall:.1f} s"
+        )
+    return SACResult(
+        run_dir=run_dir,
+        iteration=iteration,
+        env_steps=int(runner.env_steps[0]),
+        evaluation=evaluation or {},
+        wall_time_s=wall,
+        compile_time_s=sum(compile_times),
+    )
+
+
+def _fmt_list(values) -> str:
+    return "/".join(f"{v:.2f}" for v in values)
+
+
+def _metric_rows(metrics, iteration, env_steps, steps_per_second, evaluation, num_seeds) -> list[dict]:
+    rows = []
+    for seed in range(num_seeds):
+        episodes = float(np.sum(metrics["episodes"][seed]))
+        ratio = (lambda key: float(np.sum(metrics[key][seed])) / episodes) if episodes else (lambda key: math.nan)
+        row = {
+            "iteration": iteration,
+            "seed": seed,
+            "env_steps": env_steps,
+            "episodes": int(episodes),
+            "return": ratio("return_sum"),
+            "success_rate": ratio("successes"),
+            "violation_rate": ratio("violations"),
+        }
+        for name in LOSS_KEYS:
+            row[name] = float(np.mean(metrics[name][seed]))
+        row["steps_per_second"] = steps_per_second
+        for name in ("success_rate", "violation_rate", "return"):
+            row[f"eval_{name}"] = float(evaluation[name][seed]) if evaluation else math.nan
+        rows.append(row)
+    return rows
+
+
+def _progress(label, rows, iteration, total, evaluation) -> str:
+    mean = lambda key: float(np.nanmean([row[key] for row in rows])) if any(
+        math.isfinite(row[key]) for row in rows
+    ) else math.nan
+    items = [
+        ("it", f"{iteration}/{total}"),
+        ("steps", rows[0]["env_steps"], ",d"),
+        ("return", mean("return"), ".1f"),
+        ("success", mean("success_rate"), ".2f"),
+        ("cost", mean("violation_rate"), ".2f"),
+        ("q_loss", mean("critic_loss"), ".3g"),
+        ("pi_loss", mean("actor_loss"), ".3g"),
+        ("alpha", mean("alpha"), ".3g"),
+        ("steps/s", rows[0]["steps_per_second"], ",.0f"),
+    ]
+    if evaluation:
+        items.append(("eval success", mean("eval_success_rate"), ".2f"))
+        items.append(("eval cost", mean("eval_violation_rate"), ".2f"))
+    return progress_line(f"[{label}]", items)
+
+
+def load_run_config(run_dir: str | Path) -> tuple[dict, Config]:
+    """(the raw config.json, the Config rebuilt from it) of a run folder."""
+    saved = ckpt.load_config_dict(run_dir)
+    if not isinstance(saved, dict) or "config" not in saved:
+        raise ckpt.CheckpointError(f"{Path(run_dir) / ckpt.CONFIG_FILE} is not a run config (no 'config' key)")
+    try:
+        return saved, config_from_json_dict(saved["config"])
+    except ValueError as error:
+        raise ckpt.CheckpointError(f"{Path(run_dir) / ckpt.CONFIG_FILE}: {error}") from None
