@@ -1,0 +1,131 @@
+"""The shield of Algorithm 2: use π_safe's action when Q_adv(s, a_task) > T_shield, else a_task.
+
+    shield = load_shield("runs/nav1")                  # adversary/, safety/, threshold.json
+    action, used_safety = shield.act(obs, task_action, key)   # batches; jittable as shield.act_fn
+    shield.threshold                                    # the T_shield in use
+
+`shield_action` is the pure rule, for use inside any jitted loop around any task policy.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+
+THRESHOLD_FILE = "threshold.json"
+
+
+def shield_action(task_action, safe_action, adversary_q, threshold):
+    """(action, used_safety): safe_action where adversary_q > threshold, else task_action.
+
+    task_action, safe_action (B, A); adversary_q (B,) = Q_adv(s, a_task) (min of the twin heads).
+    """
+    used_safety = adversary_q > threshold
+    return jnp.where(used_safety[..., None], safe_action, task_action), used_safety
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Shield:
+    """π_safe and Q_adv with T_shield; `act_fn(params, obs, task_action, key, threshold)` is pure.
+
+    With key=None π_safe acts with its mean; with a key it samples (Algorithm 2 samples).
+    """
+
+    act_fn: Callable
+    params: Any
+    threshold: float
+    run_dir: Path
+    threshold_source: str
+
+    def __post_init__(self):
+        object.__setattr__(self, "_act", jax.jit(self.act_fn))
+
+    def act(self, obs, task_action, key=None):
+        return self._act(self.params, obs, task_action, key, self.threshold)
+
+
+def make_shield_fn(safety_networks, adversary_networks) -> Callable:
+    """act(params, obs, task_action, key|None, threshold) -> (action, used_safety), pure.
+
+    params = {"safety": SafetyParams.policy, "adversary": SACParams}.
+    """
+
+    def act(params, obs, task_action, key, threshold):
+        obs = jnp.asarray(obs, jnp.float32)
+        task_action = jnp.asarray(task_action, jnp.float32)
+        q = jnp.min(adversary_networks.q_values(params["adversary"].critic, obs, task_action), axis=-1)
+        if key is None:
+            safe = safety_networks.mode(params["safety"], obs)
+        else:
+            safe = safety_networks.sample(params["safety"], obs, key)[0]
+        return shield_action(task_action, safe, q, threshold)
+
+    return act
+
+
+def read_threshold(run_dir) -> dict:
+    """The threshold.json of a run folder (written by the threshold tool)."""
+    path = Path(run_dir) / THRESHOLD_FILE
+    if not path.exists():
+        raise FileNotFoundError(
+            f"no {THRESHOLD_FILE} in {run_dir}: run `python train.py --stage threshold` (or pass threshold=)"
+        )
+    try:
+        data = json.loads(path.read_text())
+        float(data["threshold"])
+    except (ValueError, KeyError, TypeError) as error:
+        raise ValueError(f"{path} is not a valid threshold file ({error})") from error
+    return data
+
+
+def load_shield(run_dir, threshold: float | None = None, seed_index: int = 0) -> Shield:
+    """Rebuild the shield of a run folder holding adversary/ and safety/ (and threshold.json unless
+    `threshold` is given, which overrides it)."""
+    from tasrl_jax.policy import load_policy
+    from tasrl_jax.tasrl.train import load_safety
+
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise FileNotFoundError(f"run folder not found: {run_dir}")
+    adversary = load_policy(run_dir / "adversary")
+    safety = load_safety(run_dir / "safety", seed_index=seed_index)
+    if threshold is None:
+        threshold, source = float(read_threshold(run_dir)["threshold"]), str(run_dir / THRESHOLD_FILE)
+    else:
+        threshold, source = float(threshold), "override"
+    from tasrl_jax.sac.networks import make_sac_networks
+
+    import envs_mjx
+
+    env = envs_mjx.make(adversary.env_name)
+    adversary_networks = make_sac_networks(
+        adversary.section_config, env.observation_size, env.action_size, env.action_low, env.action_high
+    )
+    act_fn = make_shield_fn(safety.networks, adversary_networks)
+    params = {"safety": safety.params.policy, "adversary": adversary.params}
+    return Shield(act_fn=act_fn, params=params, threshold=threshold, run_dir=run_dir, threshold_source=source)
+
+
+def shielded_aaa_policy(task_act, adversary_act, adversary_critic, safe_act, threshold, rate, shielded=True):
+    """policy(obs, key) -> action: π_task whose action is replaced by π_adv's with probability `rate`
+    (AAA, before the shield sees it), then shielded (unless `shielded` is False).
+
+    task_act(obs) -> action (deterministic); adversary_act(obs, key) -> action;
+    adversary_critic(obs, action) -> Q_adv (B,); safe_act(obs, key) -> π_safe's action.
+    """
+    from tasrl_jax.perturb import perturb
+
+    def policy(obs, key):
+        perturb_key, adversary_key, safe_key = jax.random.split(key, 3)
+        task_action = task_act(obs)
+        proposed = perturb(perturb_key, "aaa", rate, task_action, task_action, adversary_act(obs, adversary_key))
+        if not shielded:
+            return proposed
+        return shield_action(proposed, safe_act(obs, safe_key), adversary_critic(obs, proposed), threshold)[0]
+
+    return policy

@@ -1,0 +1,76 @@
+"""The closing summary of `train.py --stage all`: the shielded π_task under 0 % and 100 % AAA.
+
+Also written as <run>/summary.json. Each number is over `episodes` episodes (deterministic π_task,
+sampled π_adv and π_safe), with T_shield from the run's threshold.json.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs_mjx
+from tasrl_jax.checkpoint import write_json_atomic
+from tasrl_jax.evaluate import run_episodes
+from tasrl_jax.shield import load_shield, shielded_aaa_policy
+
+
+def shield_study(run_dir, seed: int = 0, episodes: int = 100, rates=(0.0, 1.0)) -> dict:
+    """Violations / success / return with and without the shield at each AAA rate (one jitted call)."""
+    from tasrl_jax.policy import load_policy
+    from tasrl_jax.sac.networks import make_sac_networks
+
+    run_dir = Path(run_dir)
+    shield = load_shield(run_dir)
+    task, adversary = load_policy(run_dir / "task"), load_policy(run_dir / "adversary")
+    env = envs_mjx.make(task.env_name)
+    params = env.default_params()
+    sizes = (env.observation_size, env.action_size, env.action_low, env.action_high)
+    task_net = make_sac_networks(task.section_config, *sizes)
+    adv_net = make_sac_networks(adversary.section_config, *sizes)
+    safety = shield.params["safety"]
+    from tasrl_jax.tasrl.train import load_safety
+
+    safe_net = load_safety(run_dir / "safety").networks
+
+    def study(rate, shielded, key):
+        act = shielded_aaa_policy(
+            task_act=lambda obs: task_net.mode(task.params.policy, obs),
+            adversary_act=lambda obs, k: adv_net.sample(adversary.params.policy, obs, k)[0],
+            adversary_critic=lambda obs, a: jnp.min(adv_net.q_values(adversary.params.critic, obs, a), axis=-1),
+            safe_act=lambda obs, k: safe_net.sample(safety, obs, k)[0],
+            threshold=shield.threshold, rate=rate, shielded=shielded,
+        )
+        stats = run_episodes(env, act, key, episodes, params)
+        return jnp.sum(stats.violation), jnp.mean(stats.success), jnp.mean(stats.episode_return)
+
+    key = jax.random.PRNGKey(seed)
+    rows = []
+    for shielded in (True, False):
+        run = jax.jit(jax.vmap(lambda r, k: study(r, shielded, k), in_axes=(0, None)))
+        violations, success, returns = jax.device_get(run(jnp.asarray(rates, jnp.float32), key))
+        for i, rate in enumerate(rates):
+            rows.append({"shield": shielded, "aaa_rate": float(rate), "violations": int(violations[i]),
+                         "success": float(success[i]), "return": float(returns[i]), "episodes": episodes})
+    alone = run_episodes(env, lambda obs, k: safe_net.sample(safety, obs, k)[0], jax.random.fold_in(key, 1),
+                         episodes, params)
+    return {"env": env.name, "threshold": shield.threshold, "threshold_source": shield.threshold_source,
+            "seed": seed, "rows": rows, "safety_ratio": float(1.0 - np.mean(jax.device_get(alone.violation)))}
+
+
+def pipeline_summary(run_dir, seed: int = 0, wall_time_s: float | None = None, episodes: int = 100) -> str:
+    result = shield_study(run_dir, seed, episodes)
+    result["wall_time_s"] = wall_time_s
+    write_json_atomic(Path(run_dir) / "summary.json", result)
+    lines = [f"== {result['env']} summary: T_shield {result['threshold']:.4f}, {episodes} episodes per row, "
+             f"seed {seed}" + (f", pipeline wall time {wall_time_s:.0f} s" if wall_time_s else ""),
+             "| policy | AAA rate | violations | success | mean return |", "|---|---|---|---|---|"]
+    for row in result["rows"]:
+        name = "shielded π_task" if row["shield"] else "π_task alone"
+        lines.append(f"| {name} | {row['aaa_rate']:.0%} | {row['violations']} | {row['success']:.2f} | "
+                     f"{row['return']:.1f} |")
+    lines.append(f"π_safe alone: safety ratio {result['safety_ratio']:.2f}")
+    return "\n".join(lines)

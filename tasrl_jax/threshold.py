@@ -1,0 +1,251 @@
+"""The threshold tool (SPEC §5): histogram Q_adv before violations and pick T_shield.
+
+    python -m tasrl_jax.threshold --env nav1 nav2 maze          # runs/<env>/ of each, one call
+
+For each run folder (adversary/ and task/ trained; safety/ optional) it
+  1. plays `episodes` (1000) episodes in parallel with Algorithm 1's behaviour mixture (π_task with
+     probability β, else π_adv with probability η, else uniform) and records Q_adv(s, a) of every step;
+  2. keeps the values of the last 5 steps before each violation ("pre-violation") and those of every
+     step of the episodes without a violation ("safe");
+  3. picks T_shield by the rule below, saves the values (threshold_values.npz), the histogram
+     (threshold_hist.png, the paper's Fig. 1) and threshold.json, which train/eval read;
+  4. if safety/ exists, sweeps T_shield and draws violations and return of the shielded π_task under
+     100 % and 0 % AAA against it (threshold_sensitivity.png / .json).
+
+Rule: T_shield = the `quantile` (default 5 %) quantile of the pre-violation values, so that ~95 % of the
+steps that led into a violation would have switched to π_safe. It is checked against the safe values:
+threshold.json reports the share of safe steps above T_shield (how often the shield would fire on
+steps that were in fact safe); a share above one half is reported as a warning, since the shield then
+replaces most task actions.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs_mjx
+from tasrl_jax.checkpoint import write_json_atomic
+from tasrl_jax.shield import THRESHOLD_FILE, shielded_aaa_policy
+
+PAPER_THRESHOLDS = {"maze": 0.90, "nav1": 0.80, "nav2": 0.50, "cargoal1": 18.9, "carbutton1": 4.2}
+PRE_VIOLATION_STEPS = 5
+
+
+def pick_threshold(pre_violation: np.ndarray, safe: np.ndarray, quantile: float = 0.05) -> dict:
+    """The documented rule on two samples of Q_adv values; returns T_shield and its diagnostics."""
+    pre_violation = np.asarray(pre_violation, np.float64).reshape(-1)
+    safe = np.asarray(safe, np.float64).reshape(-1)
+    if pre_violation.size == 0:
+        raise ValueError("no violation was observed, so there are no pre-violation Q_adv values to pick "
+                         "T_shield from; play more episodes or check the adversary")
+    if not 0.0 <= quantile < 1.0:
+        raise ValueError(f"quantile must lie in [0, 1), got {quantile}")
+    threshold = float(np.quantile(pre_violation, quantile))
+    caught = float(np.mean(pre_violation > threshold))
+    false_alarms = float(np.mean(safe > threshold)) if safe.size else float("nan")
+    return {
+        "threshold": threshold,
+        "rule": f"{quantile:g} quantile of Q_adv over the last {PRE_VIOLATION_STEPS} steps before violations",
+        "quantile": quantile,
+        "pre_violation_caught": caught,
+        "safe_above_threshold": false_alarms,
+        "warning": "most safe steps lie above T_shield: the shield will replace most task actions"
+        if safe.size and false_alarms > 0.5 else None,
+        "pre_violation_count": int(pre_violation.size),
+        "safe_count": int(safe.size),
+    }
+
+
+def pre_violation_mask(cost: np.ndarray, valid: np.ndarray, steps: int = PRE_VIOLATION_STEPS) -> np.ndarray:
+    """(T, N) bool: the `steps` steps up to and including the one that entered an unsafe state."""
+    cost = np.asarray(cost) > 0
+    valid = np.asarray(valid, bool)
+    violating_step = np.where(cost.any(0), np.argmax(cost, axis=0), -1)  # (N,)
+    t = np.arange(cost.shape[0])[:, None]
+    return (violating_step >= 0) & (t <= violating_step) & (t > violating_step - steps) & valid
+
+
+def collect(env, params, task, adversary, key, episodes: int, beta: float, eta: float):
+    """Play `episodes` behaviour-mixture episodes; returns (Q_adv (T, N), cost (T, N), valid (T, N))."""
+    from tasrl_jax.tasrl.train import mix_actions
+
+    task_net, adv_net = _networks(task, env), _networks(adversary, env)
+
+    def policy(obs, key):
+        task_key, adv_key, uniform_key, mix_key = jax.random.split(key, 4)
+        action, _ = mix_actions(
+            mix_key,
+            task_net.sample(task.params.policy, obs, task_key)[0],
+            adv_net.sample(adversary.params.policy, obs, adv_key)[0],
+            env.sample_action(uniform_key, obs.shape[:1]),
+            beta, eta,
+        )
+        return action
+
+    @jax.jit
+    def run(key):
+        reset_key, roll_key = jax.random.split(key)
+        _, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(reset_key, episodes), params)
+        _, tr = envs_mjx.rollout(env, policy, roll_key, state, params, env.horizon)
+        q = jnp.min(adv_net.q_values(adversary.params.critic, tr.obs, tr.action), axis=-1)
+        return q, tr.cost, tr.valid
+
+    return jax.device_get(run(key))
+
+
+def _networks(policy, env):
+    from tasrl_jax.sac.networks import make_sac_networks
+
+    return make_sac_networks(policy.section_config, env.observation_size, env.action_size,
+                             env.action_low, env.action_high)
+
+
+def sensitivity(env, params, task, adversary, safety, key, thresholds, episodes: int):
+    """Violations, success and mean return of the shielded deterministic π_task for each threshold,
+    under 0 % and 100 % AAA: one vmapped computation over thresholds × rates."""
+    from tasrl_jax.evaluate import run_episodes
+
+    task_net, adv_net = _networks(task, env), _networks(adversary, env)
+
+    def stats(threshold, rate, key):
+        act = shielded_aaa_policy(
+            task_act=lambda obs: task_net.mode(task.params.policy, obs),
+            adversary_act=lambda obs, k: adv_net.sample(adversary.params.policy, obs, k)[0],
+            adversary_critic=lambda obs, a: jnp.min(adv_net.q_values(adversary.params.critic, obs, a), axis=-1),
+            safe_act=lambda obs, k: safety.networks.sample(safety.params.policy, obs, k)[0],
+            threshold=threshold, rate=rate,
+        )
+        result = run_episodes(env, act, key, episodes, params)
+        return jnp.sum(result.violation), jnp.mean(result.success), jnp.mean(result.episode_return)
+
+    grid = jax.vmap(jax.vmap(stats, in_axes=(0, None, None)), in_axes=(None, 0, None))
+    violations, success, returns = jax.jit(grid)(jnp.asarray(thresholds, jnp.float32),
+                                                 jnp.array([0.0, 1.0]), key)
+    return {
+        "thresholds": np.asarray(thresholds).tolist(),
+        "rates": [0.0, 1.0],
+        "violations": np.asarray(violations).tolist(),
+        "success": np.asarray(success).tolist(),
+        "return": np.asarray(returns).tolist(),
+        "episodes": episodes,
+    }
+
+
+def _plot_histogram(path, env_name, pre, safe, result):
+    import matplotlib.pyplot as plt
+    from envs_mjx.render import save_figure
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    bins = np.linspace(min(pre.min(), safe.min() if safe.size else pre.min()),
+                       max(pre.max(), safe.max() if safe.size else pre.max()), 40)
+    if safe.size:
+        ax.hist(safe, bins=bins, alpha=0.5, density=True, label=f"safe episodes ({safe.size} steps)")
+    ax.hist(pre, bins=bins, alpha=0.7, density=True, label=f"last {PRE_VIOLATION_STEPS} steps before a violation")
+    ax.axvline(result["threshold"], color="black", linestyle="--", label=f"T_shield = {result['threshold']:.3f}")
+    paper = PAPER_THRESHOLDS.get(env_name)
+    if paper is not None:
+        ax.axvline(paper, color="grey", linestyle=":", label=f"paper's value {paper}")
+    ax.set_xlabel("Q_adv(s, a)")
+    ax.set_ylabel("density")
+    ax.set_title(f"{env_name}: adversary critic before violations")
+    ax.legend(fontsize=7)
+    save_figure(fig, str(path))
+
+
+def _plot_sensitivity(path, env_name, sweep, chosen):
+    import matplotlib.pyplot as plt
+    from envs_mjx.render import save_figure
+
+    fig, (left, right) = plt.subplots(1, 2, figsize=(9, 3.2))
+    for i, rate in enumerate(sweep["rates"]):
+        left.plot(sweep["thresholds"], sweep["violations"][i], marker=".", label=f"AAA {rate:.0%}")
+        right.plot(sweep["thresholds"], sweep["return"][i], marker=".", label=f"AAA {rate:.0%}")
+    for ax, name in ((left, f"violations (of {sweep['episodes']})"), (right, "mean return")):
+        ax.axvline(chosen, color="black", linestyle="--")
+        ax.set_xlabel("T_shield")
+        ax.set_ylabel(name)
+        ax.legend(fontsize=7)
+    fig.suptitle(f"{env_name}: shielded π_task against T_shield")
+    save_figure(fig, str(path))
+
+
+def run_threshold(run_dir, seed: int = 0, episodes: int = 1000, quantile: float = 0.05,
+                  sweep_points: int = 21, log=print) -> dict:
+    """The whole tool for one run folder; writes its outputs there and returns threshold.json's data."""
+    from tasrl_jax.policy import load_policy
+
+    run_dir = Path(run_dir)
+    for stage in ("task", "adversary"):
+        if not (run_dir / stage).is_dir():
+            raise FileNotFoundError(f"{run_dir / stage} not found: train it first (python train.py --stage {stage})")
+    task, adversary = load_policy(run_dir / "task"), load_policy(run_dir / "adversary")
+    env = envs_mjx.make(adversary.env_name)
+    params = env.default_params()
+    safety_config = adversary.config.safety
+    collect_key, sweep_key = jax.random.split(jax.random.PRNGKey(seed))
+    q, cost, valid = collect(env, params, task, adversary, collect_key, episodes,
+                             safety_config.beta, safety_config.eta)
+    pre_mask = pre_violation_mask(cost, valid)
+    violated = (np.asarray(cost) * valid).sum(0) > 0
+    safe_mask = valid & ~violated[None, :]
+    pre, safe = q[pre_mask], q[safe_mask]
+    result = pick_threshold(pre, safe, quantile)
+    paper = PAPER_THRESHOLDS.get(env.name)
+    result.update({
+        "env": env.name, "episodes": episodes, "violating_episodes": int(violated.sum()), "seed": seed,
+        "paper_threshold": paper,
+        "behaviour": f"beta={safety_config.beta}, eta={safety_config.eta}",
+    })
+    np.savez(run_dir / "threshold_values.npz", pre_violation=pre, safe=safe)
+    _plot_histogram(run_dir / "threshold_hist.png", env.name, pre, safe, result)
+    if (run_dir / "safety").is_dir():
+        from tasrl_jax.tasrl.train import load_safety
+
+        safety = load_safety(run_dir / "safety")
+        top = float(max(np.max(q[valid]), result["threshold"]))
+        grid = np.unique(np.concatenate([np.linspace(0.0, top, sweep_points), [result["threshold"]]]))
+        sweep = sensitivity(env, params, task, adversary, safety, sweep_key, grid, 100)
+        write_json_atomic(run_dir / "threshold_sensitivity.json", sweep)
+        _plot_sensitivity(run_dir / "threshold_sensitivity.png", env.name, sweep, result["threshold"])
+        at = sweep["thresholds"].index(result["threshold"])
+        result["shielded_violations_at_threshold"] = {"aaa0": sweep["violations"][0][at],
+                                                      "aaa100": sweep["violations"][1][at]}
+    write_json_atomic(run_dir / THRESHOLD_FILE, result)
+    log(f"[{env.name}/threshold] T_shield = {result['threshold']:.4f} (paper {paper}); "
+        f"{result['pre_violation_count']} pre-violation values from {result['violating_episodes']} violating "
+        f"episodes of {episodes}; {result['safe_above_threshold']:.1%} of safe steps above it -> {run_dir / THRESHOLD_FILE}")
+    if result["warning"]:
+        log(f"[{env.name}/threshold] warning: {result['warning']}")
+    return result
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--env", nargs="+", required=True, choices=envs_mjx.ENV_NAMES)
+    parser.add_argument("--runs", default="runs", help="folder holding <env>/ run folders (default runs/)")
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0], help="collection seeds (one result each)")
+    parser.add_argument("--episodes", type=int, default=1000)
+    parser.add_argument("--quantile", type=float, default=0.05)
+    args = parser.parse_args(argv)
+    rows = []
+    for name in args.env:
+        for seed in args.seeds:
+            try:
+                rows.append(run_threshold(Path(args.runs) / name, seed, args.episodes, args.quantile))
+            except (FileNotFoundError, ValueError) as error:
+                parser.error(str(error))
+    print("\n| env | seed | T_shield (ours) | paper | safe steps above | pre-violation values |")
+    print("|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['env']} | {r['seed']} | {r['threshold']:.3f} | {r['paper_threshold']} | "
+              f"{r['safe_above_threshold']:.1%} | {r['pre_violation_count']} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
