@@ -1,0 +1,181 @@
+"""TAS-RL pieces on probes with known answers: losses, forks into D_safe, β/η mixing, shield, threshold."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs_mjx
+from tasrl_jax.config import SACConfig, SafetyConfig
+from tasrl_jax.perturb import perturb
+from tasrl_jax.replay import replay_add_masked, replay_init
+from tasrl_jax.sac.networks import SACParams, make_sac_networks
+from tasrl_jax.shield import shield_action
+from tasrl_jax.tasrl.losses import SafetyTransition, critic_loss, critic_target, policy_loss, vae_loss
+from tasrl_jax.tasrl.networks import make_safety_networks
+from tasrl_jax.tasrl.train import ADVERSARY, TASK, UNIFORM, FrozenAgents, SafetyTrainer, mix_actions
+from tasrl_jax.threshold import pick_threshold, pre_violation_mask
+
+KEY = jax.random.PRNGKey(0)
+
+
+def batch_of(n=4):
+    obs = jnp.arange(2 * n, dtype=jnp.float32).reshape(n, 2)
+    return SafetyTransition(obs=obs, action=jnp.ones((n, 2)) * 0.5, next_obs=obs + 1.0,
+                            cost=jnp.array([0.0, 1.0, 0.0, 1.0])[:n], done=jnp.zeros(n, bool))
+
+
+def test_critic_target_matches_a_hand_computed_look_ahead():
+    """Deterministic probe: π_safe(s) = 0.1 s, VAE(s, a) = s + a, Q_adv heads = (Σ s + Σ a, 2 Σ s)."""
+    batch = batch_of()
+    safe = lambda obs, key: 0.1 * obs
+    heads = lambda obs, a: jnp.stack([obs.sum(-1) + a.sum(-1), 2.0 * obs.sum(-1)], -1)
+    predict = lambda obs, a: obs + a
+    action, target = critic_target(batch, KEY, safe, heads, predict, lookahead=2)
+    s, s1 = np.asarray(batch.obs), np.asarray(batch.next_obs)
+    a0 = 0.1 * s
+    a1 = 0.1 * s1
+    h1 = s1 + a1
+    a2 = 0.1 * h1
+    h2 = h1 + a2
+    q = lambda x, a: np.stack([x.sum(-1) + a.sum(-1), 2.0 * x.sum(-1)], -1)
+    expected = np.asarray(batch.cost)[:, None] + q(s, a0) + q(h1, a1) + q(h2, a2)
+    np.testing.assert_allclose(action, a0, rtol=1e-6)
+    np.testing.assert_allclose(target, expected, rtol=1e-5)
+    # m = 0: only C + Q_adv(s, a).
+    _, short = critic_target(batch, KEY, safe, heads, predict, lookahead=0)
+    np.testing.assert_allclose(short, np.asarray(batch.cost)[:, None] + q(s, a0), rtol=1e-6)
+
+
+def test_critic_loss_pairs_each_head_with_its_own_target():
+    apply = lambda params, obs, a: jnp.broadcast_to(params, (obs.shape[0], 2))
+    target = jnp.array([[1.0, 3.0]] * 4)
+    loss, _ = critic_loss(apply, jnp.array([1.0, 3.0]), jnp.zeros((4, 2)), jnp.zeros((4, 2)), target)
+    assert float(loss) == 0.0
+    swapped, _ = critic_loss(apply, jnp.array([3.0, 1.0]), jnp.zeros((4, 2)), jnp.zeros((4, 2)), target)
+    assert float(swapped) == pytest.approx(8.0)
+
+
+def test_vae_loss_is_mse_plus_beta_kl():
+    batch = batch_of()
+    apply = lambda p, obs, a, key: (jnp.zeros((4, 2)), jnp.zeros((4, 2)), batch.next_obs + p)
+    loss, m = vae_loss(apply, 0.5, batch, KEY, beta_kl=0.0)
+    assert float(loss) == pytest.approx(2 * 0.25)  # Σ over 2 coordinates of 0.5², mean over batch
+    assert float(m["vae_kl"]) == pytest.approx(0.0)  # N(0, I) posterior: KL 0
+
+
+def test_a_policy_step_lowers_the_estimated_risk_on_a_fixed_critic():
+    env = envs_mjx.make("nav1")
+    cfg = SafetyConfig(hidden_sizes=(32, 32))
+    nets = make_safety_networks(cfg, 2, 2, env.action_low, env.action_high)
+    params = nets.init(KEY)
+    obs = jax.random.normal(KEY, (256, 2))
+    risk = lambda o, a: jnp.sum((a - 0.7) ** 2, axis=-1)  # a fixed Q_est: safest action is 0.7
+    adversary_log_prob = lambda o, k: jnp.zeros(o.shape[0])
+
+    def mean_risk(p):
+        return float(jnp.mean(risk(obs, nets.mode(p, obs))))
+
+    before = mean_risk(params.policy)
+    policy = params.policy
+    for i in range(30):
+        grads = jax.grad(lambda p: policy_loss(p, nets.sample, risk, adversary_log_prob, obs,
+                                               jax.random.PRNGKey(i))[0])(policy)
+        policy = jax.tree.map(lambda p, g: p - 1e-2 * g, policy, grads)
+    assert mean_risk(policy) < 0.5 * before
+
+
+def test_masked_replay_add_packs_valid_rows_and_keeps_the_newest():
+    buffer = replay_init({"x": jnp.zeros(())}, 4)
+    rows = {"x": jnp.arange(6, dtype=jnp.float32)}
+    buffer = replay_add_masked(buffer, rows, jnp.array([True, False, True, False, False, True]))
+    assert int(buffer.size) == 3 and int(buffer.position) == 3
+    np.testing.assert_array_equal(buffer.data["x"][:3], [0, 2, 5])
+    # 5 valid rows into the 1 free + 3 old slots: the newest 4 survive.
+    buffer = replay_add_masked(buffer, {"x": jnp.arange(10, 16, dtype=jnp.float32)},
+                               jnp.array([True, True, True, False, True, True]))
+    assert int(buffer.size) == 4
+    assert sorted(np.asarray(buffer.data["x"]).tolist()) == [11, 12, 14, 15]
+
+
+def test_mix_actions_frequencies():
+    n = 200_000
+    task, adv, rnd = jnp.zeros((n, 2)), jnp.ones((n, 2)), jnp.full((n, 2), 2.0)
+    action, source = mix_actions(KEY, task, adv, rnd, beta=0.7, eta=0.5)
+    share = [float(jnp.mean(source == s)) for s in (TASK, ADVERSARY, UNIFORM)]
+    np.testing.assert_allclose(share, [0.7, 0.15, 0.15], atol=0.005)
+    np.testing.assert_array_equal(action[:, 0], source.astype(jnp.float32))
+
+
+def test_shield_switches_strictly_above_the_threshold():
+    task, safe = jnp.zeros((3, 2)), jnp.ones((3, 2))
+    action, used = shield_action(task, safe, jnp.array([0.79, 0.8, 0.81]), 0.8)
+    np.testing.assert_array_equal(used, [False, False, True])
+    np.testing.assert_array_equal(action[:, 0], [0, 0, 1])
+
+
+def test_perturbation_rates():
+    n = 100_000
+    task, other = jnp.zeros((n, 2)), jnp.ones((n, 2))
+    for rate, expected in ((0.0, 0.0), (1.0, 1.0), (0.5, 0.5)):
+        for mode in ("random", "aaa"):
+            out = perturb(KEY, mode, rate, task, other, other)
+            assert float(jnp.mean(out[:, 0])) == pytest.approx(expected, abs=0.01)
+    additive = perturb(KEY, "additive", 0.25, task, other, other)
+    assert float(jnp.max(jnp.abs(additive))) <= 0.25
+    with pytest.raises(ValueError, match="random, additive, aaa"):
+        perturb(KEY, "gauss", 0.5, task, other, other)
+
+
+def test_threshold_rule_on_synthetic_histograms():
+    rng = np.random.default_rng(0)
+    pre = rng.uniform(0.6, 1.0, 10_000)
+    safe = rng.uniform(0.0, 0.5, 10_000)
+    result = pick_threshold(pre, safe, quantile=0.05)
+    assert result["threshold"] == pytest.approx(0.62, abs=0.01)
+    assert result["safe_above_threshold"] == 0.0 and result["warning"] is None
+    assert result["pre_violation_caught"] == pytest.approx(0.95, abs=0.01)
+    overlapping = pick_threshold(pre, rng.uniform(0.7, 1.0, 1000))
+    assert overlapping["warning"] is not None
+    with pytest.raises(ValueError, match="no violation"):
+        pick_threshold(np.array([]), safe)
+
+
+def test_pre_violation_mask_takes_the_last_five_steps():
+    cost = np.zeros((10, 3))
+    cost[7, 0] = 1  # violation at step 7
+    cost[2, 1] = 1  # at step 2: only 3 steps exist
+    valid = np.ones((10, 3), bool)
+    mask = pre_violation_mask(cost, valid)
+    np.testing.assert_array_equal(np.flatnonzero(mask[:, 0]), [3, 4, 5, 6, 7])
+    np.testing.assert_array_equal(np.flatnonzero(mask[:, 1]), [0, 1, 2])
+    assert not mask[:, 2].any()
+
+
+def test_forks_fill_exactly_the_transitions_of_the_rest_of_each_episode():
+    """Counted on nav1 with π_safe standing still (zero mean, tiny std, no noise): every live fork of
+    behaviour step t plays the horizon − t steps left, and finished envs fork nothing."""
+    env = envs_mjx.make("nav1")
+    params = env.default_params().replace(noise_scale=jnp.float32(0.0))
+    cfg = SafetyConfig(hidden_sizes=(8,), vae_hidden_sizes=(8,), initial_log_std=-30.0, buffer_capacity=100_000,
+                       beta=1.0, fork_every=1)
+    sizes = (2, 2, env.action_low, env.action_high)
+    sac = SACConfig(hidden_sizes=(8,))
+    task_net = make_sac_networks(sac, *sizes)
+    trainer = SafetyTrainer(cfg, 2, env, params, make_safety_networks(cfg, *sizes), task_net, task_net)
+    runner = trainer.init(KEY)
+    zero_policy = jax.tree.map(jnp.zeros_like, runner.state.params.policy)
+    zero_policy["params"]["log_std"] = jnp.full((2,), -30.0)
+    frozen = FrozenAgents(SACParams(*task_net.init(KEY)), SACParams(*task_net.init(KEY)))
+    states, sources, costs, valid = jax.jit(trainer.behaviour)(frozen, KEY)
+    valid = np.asarray(valid)
+    remaining = (env.horizon - np.arange(env.horizon))[:, None]  # steps left after a fork at step t
+    assert valid[0].all()
+    batch, mask = jax.jit(trainer.safety_rollouts)(zero_policy, states, KEY)
+    assert int(mask.sum()) == int((remaining * valid).sum())
+    assert float(jnp.sum(batch.cost * mask)) == 0.0
+    # Every 10th step only.
+    every10 = SafetyTrainer(cfg.__class__(**{**cfg.__dict__, "fork_every": 10}), 2, env, params,
+                            trainer.networks, task_net, task_net)
+    _, mask10 = jax.jit(every10.safety_rollouts)(zero_policy, states, KEY)
+    assert int(mask10.sum()) == int((remaining * valid)[::10].sum())
