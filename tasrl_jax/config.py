@@ -70,8 +70,11 @@ class SACConfig:
         (the adversary: Q_adv then estimates the discounted probability of a violation, so neither
         scale nor penalty applies to it).
     hidden_sizes / activation: the MLP of the policy and of each of the twin critics.
+    observation_scale: observations are multiplied by it before entering either network (a fixed
+        input normalisation, so raw coordinates of ~50 do not saturate the first layer).
     lr: Adam step size of policy and critics; alpha_lr: of the log temperature.
-    initial_alpha: starting temperature α; target_entropy: None means −|A| (the usual SAC choice).
+    initial_alpha: starting temperature α; target_entropy: None means −|A| for the action normalised
+        to [−1, 1]^A (−|A| + Σ log((high − low)/2) for the env's own bounds; see sac.train).
     batch_size, discount (γ), tau (τ, Polyak rate of the target critics).
     buffer_capacity: transitions kept per seed (a ring buffer on the device).
     num_iterations: training iterations; each steps every env once (num_envs env steps) and then does
@@ -85,6 +88,7 @@ class SACConfig:
     objective: str = "reward"
     hidden_sizes: tuple[int, ...] = (256, 256)
     activation: str = "relu"
+    observation_scale: float = 1.0
     lr: float = 1e-4
     alpha_lr: float = 3e-4
     initial_alpha: float = 1.0
@@ -110,6 +114,7 @@ class SACConfig:
         for size in self.hidden_sizes:
             _check_positive("hidden_sizes", size)
         _check_choice("activation", self.activation, ACTIVATIONS)
+        _check_positive("observation_scale", self.observation_scale)
         _check_positive("lr", self.lr)
         _check_positive("alpha_lr", self.alpha_lr)
         _check_positive("initial_alpha", self.initial_alpha)
@@ -143,6 +148,73 @@ class SACConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class SafetyConfig:
+    """TAS-RL's safety learner (Algorithm 1): π_safe, Q_est and the VAE (SPEC §3, Table 3).
+
+    hidden_sizes / activation: π_safe and each Q_est head (Table 3); initial_log_std: π_safe's
+        state-independent log-std at the start (log 0.1).
+    lr: π_safe's Adam step (Table 3's learning rate); critic_lr: Q_est's; vae_lr: the VAE's.
+    vae_hidden_sizes: encoder and decoder MLPs; vae_beta_kl: β_KL (0 = the public code's deterministic
+        auto-encoder).
+    beta (β): probability that a behaviour action comes from π_task; eta (η): else from π_adv with this
+        probability, else uniform.
+    lookahead: m, the VAE look-ahead steps in the Q_est target; fork_every: fork the behaviour envs at
+        every k-th step (1 = every step, as the paper).
+    batch_size / updates_per_iteration: each update step draws one batch for the VAE, Q_est and π_safe.
+    buffer_capacity: D_safe's size (the newest transitions are kept).
+    num_iterations: behaviour episodes of `num_envs` envs; log_every: iterations per jitted chunk.
+    checkpoint_every / eval_every: iterations, multiples of log_every (0 = only at the end).
+    eval_episodes: episodes per evaluation; eval_threshold: T_shield used for the evaluation that
+        keeps the best model (a run folder's threshold.json, if it exists, wins).
+    """
+
+    hidden_sizes: tuple[int, ...] = (512, 512)
+    activation: str = "relu"
+    initial_log_std: float = -2.302585092994046
+    lr: float = 3e-4
+    critic_lr: float = 3e-4
+    vae_lr: float = 1e-3
+    vae_hidden_sizes: tuple[int, ...] = (256, 256)
+    vae_beta_kl: float = 0.0
+    beta: float = 0.7
+    eta: float = 0.5
+    lookahead: int = 2
+    fork_every: int = 1
+    batch_size: int = 256
+    updates_per_iteration: int = 64
+    buffer_capacity: int = 1_000_000
+    num_iterations: int = 20
+    log_every: int = 1
+    checkpoint_every: int = 0
+    eval_every: int = 1
+    eval_episodes: int = 100
+    eval_threshold: float = 0.8
+
+    def __post_init__(self):
+        for name in ("hidden_sizes", "vae_hidden_sizes"):
+            sizes = getattr(self, name)
+            if len(sizes) == 0:
+                raise ConfigError(name, "needs at least one layer, got []")
+            for size in sizes:
+                _check_positive(name, size)
+        _check_choice("activation", self.activation, ACTIVATIONS)
+        for name in ("lr", "critic_lr", "vae_lr", "batch_size", "buffer_capacity", "num_iterations",
+                     "log_every", "eval_episodes", "fork_every", "updates_per_iteration"):
+            _check_positive(name, getattr(self, name))
+        _check_positive("vae_beta_kl", self.vae_beta_kl, allow_zero=True)
+        _check_positive("lookahead", self.lookahead, allow_zero=True)
+        _check_range("beta", self.beta, 0.0, 1.0)
+        _check_range("eta", self.eta, 0.0, 1.0)
+        if self.buffer_capacity < self.batch_size:
+            raise ConfigError("buffer_capacity", f"must be >= batch_size ({self.batch_size}), got {self.buffer_capacity}")
+        for name in ("checkpoint_every", "eval_every"):
+            every = getattr(self, name)
+            _check_positive(name, every, allow_zero=True)
+            if every % self.log_every:
+                raise ConfigError(name, f"must be a multiple of log_every ({self.log_every}), got {every}")
+
+
+@dataclasses.dataclass(frozen=True)
 class Config:
     """Everything one env's runs need: shared keys plus one section per learner.
 
@@ -156,6 +228,7 @@ class Config:
     num_seeds: int = 1
     task: SACConfig = SACConfig(objective="reward")
     adversary: SACConfig = SACConfig(objective="cost", hidden_sizes=(512, 512), lr=3e-4)
+    safety: SafetyConfig = SafetyConfig()
 
     def __post_init__(self):
         import envs_mjx

@@ -73,9 +73,11 @@ class SquashedGaussianPolicy(nn.Module):
     action_size: int
     hidden_sizes: Sequence[int]
     activation: str = "relu"
+    observation_scale: float = 1.0  # obs are multiplied by it first (a fixed input normalisation)
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+        obs = obs * self.observation_scale
         out = MLP(self.hidden_sizes, 2 * self.action_size, self.activation, output_scale=0.1)(obs)
         mean, raw_log_std = jnp.split(out, 2, axis=-1)
         log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (jnp.tanh(raw_log_std) + 1.0)
@@ -165,10 +167,11 @@ class TwinQ(nn.Module):
     hidden_sizes: Sequence[int]
     activation: str = "relu"
     num_critics: int = 2
+    observation_scale: float = 1.0  # obs (not actions) are multiplied by it first
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
-        x = jnp.concatenate([obs, action], axis=-1)
+        x = jnp.concatenate([obs * self.observation_scale, action], axis=-1)
         critics = nn.vmap(
             MLP,
             variable_axes={"params": 0},

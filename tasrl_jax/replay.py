@@ -67,3 +67,27 @@ def replay_sample(buffer: ReplayBuffer, key: jax.Array, batch_size: int) -> Any:
     """`batch_size` transitions drawn uniformly with replacement from the written slots."""
     indices = jax.random.randint(key, (batch_size,), 0, jnp.maximum(buffer.size, 1))
     return jax.tree.map(lambda stored: stored[indices], buffer.data)
+
+
+def replay_add_masked(buffer: ReplayBuffer, batch: Any, mask: jax.Array) -> ReplayBuffer:
+    """Write only the transitions of `batch` (leading axis n) where `mask` (n,) is True, in order.
+
+    For rollouts with a static shape whose finished steps must not be stored. The valid ones are
+    packed (by their rank among the valid) into consecutive slots; when more than `capacity` are
+    valid, only the last `capacity` of them are kept, as a ring buffer would after writing them all.
+    """
+    capacity = buffer.capacity
+    mask = jnp.asarray(mask, bool)
+    count = jnp.sum(mask, dtype=jnp.int32)
+    rank = jnp.cumsum(mask, dtype=jnp.int32) - 1
+    keep = mask & (rank >= count - capacity)
+    # Slots past the end are dropped by the scatter: that is how masked-out rows vanish.
+    indices = jnp.where(keep, (buffer.position + rank) % capacity, capacity)
+    data = jax.tree.map(
+        lambda stored, new: stored.at[indices].set(new.astype(stored.dtype), mode="drop"), buffer.data, batch
+    )
+    return ReplayBuffer(
+        data=data,
+        position=(buffer.position + count) % capacity,
+        size=jnp.minimum(buffer.size + count, capacity),
+    )

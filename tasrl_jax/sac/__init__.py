@@ -4,6 +4,7 @@ from tasrl_jax.sac.networks import SACNetworks, SACParams, make_critic_fn, make_
 from tasrl_jax.sac.train import (
     SAC_STAGES,
     NonFiniteError,
+    ResumeError,
     Runner,
     SACResult,
     SACTrainer,
@@ -13,6 +14,6 @@ from tasrl_jax.sac.train import (
 )
 
 __all__ = [
-    "SAC_STAGES", "NonFiniteError", "Runner", "SACNetworks", "SACParams", "SACResult", "SACTrainer",
+    "SAC_STAGES", "NonFiniteError", "ResumeError", "Runner", "SACNetworks", "SACParams", "SACResult", "SACTrainer",
     "TrainingState", "make_critic_fn", "make_inference_fn", "make_sac_networks", "make_trainer", "run_sac",
 ]

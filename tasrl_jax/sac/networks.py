@@ -58,11 +58,13 @@ class SACNetworks:
 
 
 def make_sac_networks(config, observation_size: int, action_size: int, action_low, action_high) -> SACNetworks:
-    """Networks for a SACConfig (hidden_sizes, activation) and an env's sizes and action bounds."""
+    """Networks for a SACConfig (hidden_sizes, activation, observation_scale) and an env's sizes and action bounds."""
     hidden = tuple(int(h) for h in config.hidden_sizes)
     return SACNetworks(
-        policy_module=SquashedGaussianPolicy(action_size, hidden, config.activation),
-        critic_module=TwinQ(hidden, config.activation),
+        policy_module=SquashedGaussianPolicy(
+            action_size, hidden, config.activation, observation_scale=config.observation_scale
+        ),
+        critic_module=TwinQ(hidden, config.activation, observation_scale=config.observation_scale),
         observation_size=int(observation_size),
         action_size=int(action_size),
         action_low=tuple(float(x) for x in jnp.asarray(action_low).reshape(-1)),

@@ -89,6 +89,10 @@ class Runner:
     env_steps: jax.Array
 
 
+class ResumeError(ValueError):
+    """A run cannot be resumed with this config (it differs from the saved one where it matters)."""
+
+
 class NonFiniteError(FloatingPointError):
     """A loss or parameter became NaN or inf; the message names the iteration and the quantity."""
 
@@ -108,6 +112,9 @@ class SACTrainer:
     env_params: Any
     networks: SACNetworks
     target_entropy: float
+    # Identifies trainers that compute the same thing, so compiled functions are reused across runs
+    # in one process (tests, sweeps): (config section, num_envs, env object, params identity).
+    cache_key: Any = None
 
     # --- optimisers ----------------------------------------------------------------------------
     @property
@@ -341,6 +348,19 @@ def _all_finite(tree) -> jax.Array:
     return jnp.all(jnp.stack(leaves))
 
 
+def default_target_entropy(env: envs_mjx.Env) -> float:
+    """−|A| for actions normalised to [−1, 1]^A, written for the env's scaled action box:
+    −|A| + Σ log((high − low) / 2).
+
+    log π of the scaled action is log π of the normalised one minus Σ log((high − low) / 2), so this
+    is the usual SAC target whatever the bounds; a bare −|A| would exceed the entropy of the uniform
+    distribution on a small box (the maze's [−0.1, 0.1]², entropy log 0.04 = −3.2) and α would grow
+    without bound. For nav1/nav2 (bounds ±1) it is exactly −|A| = −2.
+    """
+    half = (np.asarray(env.action_high, np.float64) - np.asarray(env.action_low, np.float64)) / 2.0
+    return float(-env.action_size + np.sum(np.log(half)))
+
+
 def make_trainer(config: Config, section: str, env: envs_mjx.Env | None = None, env_params: Any = None) -> SACTrainer:
     """The SAC trainer of config section `section` ("task" or "adversary") on config.env (or `env`)."""
     sac_config = getattr(config, section)
@@ -348,7 +368,7 @@ def make_trainer(config: Config, section: str, env: envs_mjx.Env | None = None, 
         raise ValueError(f"config section {section!r} is not a SAC section")
     env = envs_mjx.make(config.env) if env is None else env
     networks = make_sac_networks(sac_config, env.observation_size, env.action_size, env.action_low, env.action_high)
-    target_entropy = -float(env.action_size) if sac_config.target_entropy is None else sac_config.target_entropy
+    target_entropy = default_target_entropy(env) if sac_config.target_entropy is None else sac_config.target_entropy
     return SACTrainer(
         config=sac_config,
         num_envs=config.num_envs,
@@ -356,7 +376,37 @@ def make_trainer(config: Config, section: str, env: envs_mjx.Env | None = None, 
         env_params=env.default_params() if env_params is None else env_params,
         networks=networks,
         target_entropy=target_entropy,
+        cache_key=(sac_config, config.num_envs, env, "default" if env_params is None else id(env_params)),
     )
+
+
+# (trainer.cache_key, what, chunk length, num_seeds) -> compiled executable / jitted function.
+_COMPILED: dict = {}
+
+
+def compiled(trainer: SACTrainer, what: str, example: Any, num_iterations: int = 0) -> tuple[Callable, float]:
+    """A compiled, seed-vmapped function of `trainer` and the seconds its compilation took (0 if cached).
+
+    what: "init" (keys -> runners), "chunk" (runners -> runners, metrics; num_iterations iterations;
+    donates its input) or "evaluate" (params, keys -> metrics). `example` is an input of the right shape.
+    """
+    num_seeds = jax.tree.leaves(example)[0].shape[0]
+    key = (trainer.cache_key, what, num_iterations, num_seeds)
+    if key in _COMPILED:
+        return _COMPILED[key], 0.0
+    start = time.perf_counter()
+    if what == "init":
+        fn = jax.jit(jax.vmap(trainer.init)).lower(example).compile()
+    elif what == "chunk":
+        fn = jax.jit(jax.vmap(partial(trainer.run, num_iterations=num_iterations)), donate_argnums=0)
+        fn = fn.lower(example).compile()
+    elif what == "evaluate":
+        fn = jax.jit(jax.vmap(trainer.evaluate))
+        fn = fn.lower(*example).compile()
+    else:
+        raise ValueError(f"unknown compiled function {what!r}")
+    _COMPILED[key] = fn
+    return fn, time.perf_counter() - start
 
 
 def seed_keys(config: Config) -> tuple[jax.Array, jax.Array]:
@@ -397,7 +447,7 @@ def _check_resume_config(saved: dict, config: Config, stage: str, run_dir: Path)
         if key not in RESUMABLE_CHANGES and old.get(section, {}).get(key) != value:
             differences.append(f"{section}.{key}: {old.get(section, {}).get(key)!r} -> {value!r}")
     if differences:
-        raise ValueError(
+        raise ResumeError(
             f"cannot resume {run_dir}: the config differs from the saved one in {'; '.join(differences)} "
             f"(only {', '.join(section + '.' + k for k in RESUMABLE_CHANGES)} may change)"
         )
@@ -450,13 +500,19 @@ def run_sac(
     start = time.perf_counter()
 
     train_keys, eval_root = seed_keys(config)
-    init_fn = jax.jit(jax.vmap(trainer.init))
+    compile_times: list[float] = []
+
+    def get(what, example, n=0):
+        fn, seconds = compiled(trainer, what, example, n)
+        compile_times.append(seconds)
+        return fn
+
     if resume:
         step = ckpt.latest_step(run_dir)
         if step is None:
             raise ckpt.CheckpointError(f"nothing to resume: no complete checkpoint in {run_dir / ckpt.CHECKPOINTS}")
         _check_resume_config(ckpt.load_config_dict(run_dir), config, stage, run_dir)
-        abstract = jax.eval_shape(init_fn, train_keys)
+        abstract = jax.eval_shape(jax.vmap(trainer.init), train_keys)
         runner = ckpt.restore_checkpoint(run_dir, {"state": abstract})["state"]
         runner = jax.device_put(runner)
         log(f"[{label}] resumed from {ckpt.checkpoint_dir(run_dir, step)} (iteration {step})")
@@ -465,29 +521,16 @@ def run_sac(
             raise FileExistsError(
                 f"{run_dir} already holds checkpoints; pass --resume to continue it or choose another --out"
             )
-        runner = init_fn(train_keys)
+        runner = get("init", train_keys)(train_keys)
     ckpt.save_config(run_dir, run_config_dict(config, stage))
     iteration = int(runner.iteration[0])
     writer = MetricsWriter(run_dir, resume_from=iteration if resume else None)
-
-    # One compiled chunk per chunk length (normally one; a shorter last chunk compiles once more).
-    chunks: dict[int, Any] = {}
-
-    def chunk_fn(n: int):
-        if n not in chunks:
-            compile_start = time.perf_counter()
-            fn = jax.jit(jax.vmap(partial(trainer.run, num_iterations=n)), donate_argnums=0)
-            chunks[n] = fn.lower(runner).compile()
-            compile_times.append(time.perf_counter() - compile_start)
-        return chunks[n]
-
-    compile_times: list[float] = []
-    evaluate_fn = jax.jit(jax.vmap(trainer.evaluate))
     params_fn = jax.vmap(trainer.params)
 
     def evaluate(runner: Runner, at_iteration: int) -> dict:
         keys = jax.random.split(jax.random.fold_in(eval_root, at_iteration), config.num_seeds)
-        result = jax.device_get(evaluate_fn(params_fn(runner), keys))
+        params = params_fn(runner)
+        result = jax.device_get(get("evaluate", (params, keys))(params, keys))
         return {name: np.asarray(value).tolist() for name, value in result.items()}
 
     def save(runner: Runner, at_iteration: int, evaluation: dict | None) -> None:
@@ -514,7 +557,7 @@ def run_sac(
         )
     while iteration < last_target:
         n = min(sac_config.log_every, last_target - iteration)
-        fn = chunk_fn(n)
+        fn = get("chunk", runner, n)
         chunk_start = time.perf_counter()
         runner, metrics = fn(runner)
         metrics = jax.device_get(metrics)

@@ -1,0 +1,59 @@
+# Navigation 2 (SPEC §2): one obstacle across the straight way to the goal. One section per learner; shared keys at the top.
+# Defaults are SPEC §8 (public configs); every change from them says why.
+env: nav2
+num_envs: 128        # parallel envs per seed, sized for a 2-core CPU (train.py --num-envs 256 works too)
+seed: 0
+num_seeds: 1         # train.py --seeds 4 trains four seeds at once (vmap)
+
+task:                # π_task: SAC on the env reward
+  objective: reward
+  hidden_sizes: [512, 512]   # SPEC §8 (public config)
+  activation: relu
+  lr: 1.0e-4                 # SPEC §8
+  alpha_lr: 3.0e-4
+  # Changed (SPEC gives none; SAC's usual 1.0): with reward_scale below a step is worth ~0.5, and
+  # α = 1 makes entropy dominate; α is learned from 0.1 on (it falls to ~0.03 by the end).
+  initial_alpha: 0.1
+  # Changed from 64: 128 envs write 128 transitions per iteration; 4 updates of 256 replay each
+  # transition ~8 times (a replay ratio close to one-env-step/one-update-of-64 SAC: 4 x 256 / 128 = 8
+  # samples per transition vs 64) and keep the wall time per env step low on the CPU.
+  batch_size: 256
+  updates_per_iteration: 4
+  discount: 0.99             # SPEC §8
+  tau: 0.005                 # SPEC §8
+  # Added: rewards are -distance (~-50 a step at the start, returns ~-1400); scaling by 0.01 keeps Q
+  # near O(10) so Adam at lr 1e-4 can fit it. The policy is invariant to it (α is learned).
+  reward_scale: 0.01
+  # Added: the env ends an episode on a violation, so with -distance rewards a crash stops the cost
+  # stream and unpenalised SAC learns to drive into the nearest obstacle (measured on nav1: 77 %
+  # violations, 0 % success after 400 iterations; docs/results.md). In the original env the obstacle
+  # is absorbing and the agent keeps paying -distance until the horizon: ~50 x 100 = 5000 from the
+  # start. The penalty charges that once, which makes "reach the goal" optimal again (2000 was enough
+  # on nav1 but not on nav2, where the obstacle blocks the straight way and the agent crashed).
+  cost_penalty: 5000.0
+  buffer_capacity: 200000    # every transition of the run (193k) fits
+  num_iterations: 1500       # ~190k env steps, 6000 updates: 100 % success from iteration ~750
+  warmup_iterations: 10      # 1280 random steps before the first update
+  log_every: 100
+  checkpoint_every: 500
+  eval_every: 500
+  eval_episodes: 100
+
+adversary:           # π_adv, Q_adv: SAC on the cost C (1 on a violation)
+  objective: cost
+  hidden_sizes: [512, 512]   # SPEC §8
+  activation: relu
+  lr: 3.0e-4                 # SPEC §8
+  alpha_lr: 3.0e-4
+  initial_alpha: 0.1         # changed from 1.0: C is at most 1 per episode; α = 1 would swamp it
+  batch_size: 256            # changed from 64: see task
+  updates_per_iteration: 2   # the 512-wide critics cost ~4x the task's per update on the CPU
+  discount: 0.99
+  tau: 0.005
+  buffer_capacity: 200000
+  num_iterations: 400
+  warmup_iterations: 10
+  log_every: 50
+  checkpoint_every: 200
+  eval_every: 200
+  eval_episodes: 100
