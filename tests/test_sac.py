@@ -195,7 +195,9 @@ def test_default_target_entropy_is_minus_action_size_in_the_normalised_box():
 # --- probe problems trained end to end (auto-reset env -> buffer -> losses) ----------------------------
 PROBE = dict(
     hidden_sizes=(32, 32), lr=1e-3, batch_size=64, discount=0.5, initial_alpha=1e-3, alpha_lr=1e-6,
-    updates_per_iteration=4, num_iterations=300, buffer_capacity=4096, warmup_iterations=8,
+    updates_per_iteration=4, num_iterations=300, buffer_capacity=4096,
+    # 400 uniform actions: the policy soon samples only near its optimum, and Q is checked on [−1, 1].
+    warmup_iterations=50,
 )
 
 
