@@ -62,6 +62,8 @@ class Env:
     observation_size: int = 2
     action_size: int = 2
     horizon: int = 100
+    # Typical magnitude of each observation coordinate: learners divide by it so network inputs are O(1).
+    observation_scale: tuple[float, ...] = (1.0, 1.0)
     action_low: np.ndarray
     action_high: np.ndarray
 

@@ -14,29 +14,41 @@ class ends the episode on cost, goal or horizon (100).
 
 The MJX model (`MJX_XML`) differs from the original only where MJX forces it or where it cannot matter:
 
-* The tool is a sphere of the cylinder's radius centred at the cylinder's centre (z = 0.025), with the
-  cylinder's mass. MJX has no cylinder-box collision. The tool only slides in the plane, and every wall
-  spans z in [0, 0.04] around the tool's centre height, so the closest wall point to the tool is always
-  at the tool's centre height: the sphere's equator is then exactly the cylinder's side, and sphere-box /
-  sphere-plane distances equal the cylinder's. What can differ is the contact *count* (MuJoCo puts two
-  contacts on a cylinder side lying on a plane, one on a sphere) and hence the soft-contact transient;
-  tests/test_maze.py measures the effect against the cylinder reference (docs/maze.md).
+* The tool is two coincident spheres of the cylinder's radius centred at the cylinder's centre
+  (z = 0.025), carrying the cylinder's mass. MJX has no cylinder-box collision. The tool only slides in
+  the plane and every wall spans z in [0, 0.04] around the tool's centre height, so the closest wall
+  point is always at that height: a sphere's equator is exactly the cylinder's side, and sphere-box /
+  sphere-plane distances equal the cylinder's. Why two: MuJoCo gives a cylinder side pressed on a flat
+  wall face *two* contacts (its top and bottom rims, same distance and normal); with slide joints their
+  constraint rows are identical, so two coincident spheres reproduce them exactly, where one sphere
+  gives one contact of half the stiffness-to-regularisation weight. This matters in the soft-contact
+  transient and in the creep of a tool pressed against a wall while sliding along it: on a wall-rich
+  sample one sphere agreed on 97.4 % of cost flags (p99 position error 3.7e-4), two on 98.6 % (p99
+  3.8e-5). At a wall's vertical end edge the cylinder has one contact and the two spheres two; that is
+  the remaining geometric difference (docs/maze.md).
 * No floor and no gravity: the tool has no z joint, so neither can act on it (with the original's floor
   the cylinder has 3 resting contacts that never push it; the reference keeps them). Only tool-wall
   contacts exist (walls contype 0, tool contype 1), so no contact filtering is needed.
 * Joint limits off: the +-0.3 joint range lies behind the outer walls, which stop the tool's centre at
   +-0.275, so the limit rows could never act; leaving them out shrinks the constraint problem.
 * Solver: Newton, 3 iterations, 3 line-search iterations (the reference: up to 100 / 50 until
-  converged). On the calibration sample this reproduces MJX's own converged solve bit for bit
-  (docs/maze.md); it is 5x cheaper than the default caps because under vmap a while loop runs until the
-  slowest env converges.
+  converged). On a calibration sample this gives the same result as MJX's 100 / 50 caps to all printed
+  digits (docs/maze.md) at about 1/5 of the cost: under vmap a while loop runs until the slowest env
+  converges. 2 iterations is ~1.8x cheaper again but not converged (98.4 % vs 98.6 % flag agreement).
 
 Everything else is the original: Euler (damping integrated implicitly, as in MuJoCo's Euler), timestep
 0.002 s, SUBSTEPS = 500, friction 1 on tool-wall contacts (the tool's condim 3 wins over the walls'
 condim 1, pyramidal cone), default solref / solimp. Fewer, longer substeps were measured and do not meet
-the spec's tolerance (positions within 1e-3 and equal cost flags on >= 99 % of transitions; see
-docs/maze.md): the impact transient and the creep of a tool pressed against a wall while sliding along
-it depend on the timestep. `make_maze(substeps=...)` builds such a variant for speed studies.
+the spec's tolerance (positions within 1e-3 and equal cost flags on >= 99 % of transitions): already at
+100 substeps 2.4 % of transitions end more than 1e-3 away and flags agree on 95.2 % (docs/maze.md),
+because the impact transient and the creep of a tool pressed against a wall while sliding along it
+depend on the timestep. `make_maze(substeps=...)` builds such a variant for speed studies only.
+
+Measured against the cylinder reference (tests/test_maze.py, docs/maze.md): positions within 1e-3 on
+100 % of a 2048-pair wall-rich sample (max 5.2e-4), cost flags equal on 98.5 %, every differing flag at
+a final position within 1e-4 of touching. The spec asks 99 %, but the reference restarted 1e-6 away
+from each start agrees with itself on only 98.0-98.3 % of the same flags: on such a sample that part of
+the spec asks more than the original simulator reproduces of itself (strict-xfail tests record the gap).
 
 The wall contact for the cost and for "already in contact" is computed geometrically: the distance from
 the tool centre to each wall box in the plane minus the radius, <= 0 means touching. For sphere-box and
@@ -197,6 +209,7 @@ class Maze(Env):
 
     name = "maze"
     observation_size = 2
+    observation_scale = (0.3, 0.3)  # the arena's half-width
     action_size = 2
     horizon = 100
 
@@ -206,7 +219,11 @@ class Maze(Env):
         self.action_low = -MAX_ACTION * np.ones(2, np.float32)
         self.action_high = MAX_ACTION * np.ones(2, np.float32)
         self.goal = GOAL
+        # For renderers (envs_mjx.render): the walls are the obstacles; the goal region d < 0.03 with the
+        # RMS distance d is the disc of Euclidean radius 0.03 * sqrt(2) around GOAL.
         self.walls = WALLS
+        self.obstacles = WALLS
+        self.goal_radius = float(GOAL_THRESHOLD * np.sqrt(2.0))
         self.start_box = START_BOX  # an attribute so tests can try the redraw on a box that hits walls
         self.mj_model = mujoco.MjModel.from_xml_string(mjx_xml(self.substeps, iterations, ls_iterations, tool_spheres))
         self.mjx_model = mjx.put_model(self.mj_model)

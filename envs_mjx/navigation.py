@@ -82,6 +82,7 @@ class Navigation(Env):
     observation_size = 2
     action_size = 2
     horizon = 100
+    observation_scale = (50.0, 5.0)  # x spans the corridor's length, y its half-width
 
     def __init__(self, name: str, obstacles, caution_zones):
         self.name = name

@@ -20,6 +20,7 @@ from envs_mjx.base import Env
 
 class OneStep(Env):
     observation_size = 1
+    observation_scale = (1.0,)
     action_size = 1
     horizon = 1
 
@@ -53,6 +54,7 @@ class OneStep(Env):
 
 class Line(Env):
     observation_size = 1
+    observation_scale = (3.0,)
     action_size = 1
 
     def __init__(self, horizon: int = 10, nan_from_step: int | None = None):
