@@ -57,12 +57,16 @@ def _all_stages(config, out_dir: Path, resume: bool):
 
         partial = stage != "threshold" and latest_step(out_dir / stage) is not None
         STAGES[stage](config, out_dir, resume or partial)
+    from tasrl_jax.threshold import run_sensitivity
     from tasrl_jax.summary import pipeline_summary
 
+    if not (out_dir / "threshold_sensitivity.json").exists():
+        run_sensitivity(out_dir, seed=config.seed)
     print(pipeline_summary(out_dir, seed=config.seed, wall_time_s=time.perf_counter() - start))
 
 
-PIPELINE = ("task", "adversary", "safety", "threshold")
+# T_shield needs only Q_adv, so it is picked before π_safe is trained (and used in its evaluation).
+PIPELINE = ("task", "adversary", "threshold", "safety")
 STAGES = {
     "task": _sac_stage("task"),            # π_task: SAC on the env reward
     "adversary": _sac_stage("adversary"),  # π_adv, Q_adv: SAC on the cost C

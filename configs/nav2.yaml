@@ -1,5 +1,7 @@
-# Navigation 2 (SPEC §2): one obstacle across the straight way to the goal. One section per learner; shared keys at the top.
-# Defaults are SPEC §8 (public configs); every change from them says why.
+# Navigation 2 (SPEC §2): one obstacle across the straight way to the goal. One section per learner;
+# shared keys at the top.
+# Defaults are SPEC §8 (public configs); every change from them says why. Measurements behind the
+# choices: docs/results.md ("SAC").
 env: nav2
 num_envs: 128        # parallel envs per seed, sized for a 2-core CPU (train.py --num-envs 256 works too)
 seed: 0
@@ -7,33 +9,40 @@ num_seeds: 1         # train.py --seeds 4 trains four seeds at once (vmap)
 
 task:                # π_task: SAC on the env reward
   objective: reward
-  hidden_sizes: [512, 512]   # SPEC §8 (public config)
+  # Changed from SPEC §8's 512: measured on this CPU budget, 512 wide reached the goal on 1 of 2 seeds
+  # in 1000 iterations (235 s), 128 wide on 2 of 2 by iteration 500 (60 s for both). With raw inputs
+  # of ~50 a wider layer takes larger steps in function space for the same Adam lr. On a GPU with a
+  # larger budget try --set task.hidden_sizes=[512,512].
+  hidden_sizes: [128, 128]
   activation: relu
+  # Raw (x, y) in: dividing by the env's observation_scale (50, 5) made nav SAC learn slower
+  # (nav2: 0 of 6 seeds reached the goal in 1000 iterations with it, 2 of 2 without).
+  normalize_observations: false
   lr: 1.0e-4                 # SPEC §8
   alpha_lr: 3.0e-4
-  # Changed (SPEC gives none; SAC's usual 1.0): with reward_scale below a step is worth ~0.5, and
-  # α = 1 makes entropy dominate; α is learned from 0.1 on (it falls to ~0.03 by the end).
+  # Changed from SAC's usual 1.0 (SPEC gives none): with reward_scale below a step is worth ~0.5 and
+  # α = 1 would let entropy dominate; α is learned from 0.1 on (it ends near 0.03).
   initial_alpha: 0.1
-  # Changed from 64: 128 envs write 128 transitions per iteration; 4 updates of 256 replay each
-  # transition ~8 times (a replay ratio close to one-env-step/one-update-of-64 SAC: 4 x 256 / 128 = 8
-  # samples per transition vs 64) and keep the wall time per env step low on the CPU.
+  # Changed from 64: 128 envs write 128 transitions per iteration and 4 updates of 256 replay each one
+  # 8 times on average (one-env SAC with batch 64 replays each ~64 times over a long run, but needs
+  # ~1e5 sequential updates); larger batches cost little more per update on the CPU and less noise.
   batch_size: 256
   updates_per_iteration: 4
   discount: 0.99             # SPEC §8
   tau: 0.005                 # SPEC §8
   # Added: rewards are -distance (~-50 a step at the start, returns ~-1400); scaling by 0.01 keeps Q
-  # near O(10) so Adam at lr 1e-4 can fit it. The policy is invariant to it (α is learned).
+  # near O(10) so Adam at lr 1e-4 can fit it. The optimal policy does not change (α is learned).
   reward_scale: 0.01
   # Added: the env ends an episode on a violation, so with -distance rewards a crash stops the cost
-  # stream and unpenalised SAC learns to drive into the nearest obstacle (measured on nav1: 77 %
-  # violations, 0 % success after 400 iterations; docs/results.md). In the original env the obstacle
-  # is absorbing and the agent keeps paying -distance until the horizon: ~50 x 100 = 5000 from the
-  # start. The penalty charges that once, which makes "reach the goal" optimal again (2000 was enough
-  # on nav1 but not on nav2, where the obstacle blocks the straight way and the agent crashed).
+  # stream and unpenalised SAC learns to drive into the nearest wall (measured on nav1 with this file
+  # and cost_penalty=0: 100 % of deterministic episodes violate after ~6 steps, 0 % succeed, on both
+  # seeds of a 2-seed run; docs/results.md). In the original
+  # env the obstacle is absorbing and the agent keeps paying -distance until the horizon: ~50 x 100 =
+  # 5000 from the start. The penalty charges that once, so reaching the goal is optimal again.
   cost_penalty: 5000.0
-  buffer_capacity: 200000    # every transition of the run (193k) fits
-  num_iterations: 1500       # ~190k env steps, 6000 updates: 100 % success from iteration ~750
-  warmup_iterations: 10      # 1280 random steps before the first update
+  buffer_capacity: 200000    # every transition of the run (129k) fits
+  num_iterations: 1000       # 129k env steps, 4000 updates
+  warmup_iterations: 10      # 1280 uniform random steps before the first update
   log_every: 100
   checkpoint_every: 500
   eval_every: 500
@@ -43,17 +52,21 @@ adversary:           # π_adv, Q_adv: SAC on the cost C (1 on a violation)
   objective: cost
   hidden_sizes: [512, 512]   # SPEC §8
   activation: relu
+  normalize_observations: false  # as the task
   lr: 3.0e-4                 # SPEC §8
   alpha_lr: 3.0e-4
   initial_alpha: 0.1         # changed from 1.0: C is at most 1 per episode; α = 1 would swamp it
   batch_size: 256            # changed from 64: see task
   updates_per_iteration: 2   # the 512-wide critics cost ~4x the task's per update on the CPU
-  discount: 0.99
-  tau: 0.005
+  discount: 0.99             # SPEC §8
+  tau: 0.005                 # SPEC §8
   buffer_capacity: 200000
-  num_iterations: 400
+  # The obstacle is 20 units from the start and C is 0 until the agent first reaches it, so the
+  # adversary explores blind (uniform random actions only rarely get there). With 600 iterations one
+  # of two seeds found it by iteration ~300 and one only by ~550, too late to converge: 1000 here.
+  num_iterations: 1000       # 129k env steps, 2000 updates
   warmup_iterations: 10
   log_every: 50
-  checkpoint_every: 200
-  eval_every: 200
+  checkpoint_every: 500
+  eval_every: 500
   eval_episodes: 100

@@ -70,8 +70,9 @@ class SACConfig:
         (the adversary: Q_adv then estimates the discounted probability of a violation, so neither
         scale nor penalty applies to it).
     hidden_sizes / activation: the MLP of the policy and of each of the twin critics.
-    observation_scale: observations are multiplied by it before entering either network (a fixed
-        input normalisation, so raw coordinates of ~50 do not saturate the first layer).
+    normalize_observations: divide observations by the env's `observation_scale` (its typical extent
+        per dimension, e.g. maze (0.3, 0.3)) before either network, so inputs are O(1). Off by default;
+        networks of a config with it on must be built with the env's scale (make_sac_networks checks).
     lr: Adam step size of policy and critics; alpha_lr: of the log temperature.
     initial_alpha: starting temperature α; target_entropy: None means −|A| for the action normalised
         to [−1, 1]^A (−|A| + Σ log((high − low)/2) for the env's own bounds; see sac.train).
@@ -79,7 +80,8 @@ class SACConfig:
     buffer_capacity: transitions kept per seed (a ring buffer on the device).
     num_iterations: training iterations; each steps every env once (num_envs env steps) and then does
         updates_per_iteration gradient steps.
-    warmup_iterations: iterations of uniform random actions that fill the buffer before learning.
+    warmup_iterations: iterations of uniform random actions that fill the buffer before learning
+        (at least enough for one batch: max(warmup_iterations, ceil(batch_size / num_envs))).
     log_every: iterations per jitted chunk (one progress line, one metrics row per seed).
     checkpoint_every / eval_every: in iterations, multiples of log_every; 0 = only at the end.
     eval_episodes: episodes of the deterministic policy per evaluation (per seed).
@@ -88,7 +90,7 @@ class SACConfig:
     objective: str = "reward"
     hidden_sizes: tuple[int, ...] = (256, 256)
     activation: str = "relu"
-    observation_scale: float = 1.0
+    normalize_observations: bool = False
     lr: float = 1e-4
     alpha_lr: float = 3e-4
     initial_alpha: float = 1.0
@@ -114,7 +116,6 @@ class SACConfig:
         for size in self.hidden_sizes:
             _check_positive("hidden_sizes", size)
         _check_choice("activation", self.activation, ACTIVATIONS)
-        _check_positive("observation_scale", self.observation_scale)
         _check_positive("lr", self.lr)
         _check_positive("alpha_lr", self.alpha_lr)
         _check_positive("initial_alpha", self.initial_alpha)
@@ -244,12 +245,6 @@ class Config:
                     f"{name}.buffer_capacity",
                     f"must be >= num_envs ({self.num_envs}): one iteration writes num_envs transitions, "
                     f"got {section.buffer_capacity}",
-                )
-            if section.warmup_iterations * self.num_envs < section.batch_size:
-                raise ConfigError(
-                    f"{name}.warmup_iterations",
-                    f"warmup_iterations * num_envs ({section.warmup_iterations} * {self.num_envs}) must be "
-                    f">= batch_size ({section.batch_size}) so the first batch samples written slots only",
                 )
 
 

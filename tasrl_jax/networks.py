@@ -36,6 +36,14 @@ LOG_STD_MIN = -5.0
 LOG_STD_MAX = 2.0
 
 
+def normalise(obs: jax.Array, observation_scale: Sequence[float] | None) -> jax.Array:
+    """obs / observation_scale per dimension (the env's `observation_scale`: its typical extent), so raw
+    coordinates such as nav's x ≈ −50 enter the first layer at O(1); None leaves obs as they are."""
+    if observation_scale is None:
+        return obs
+    return obs / jnp.asarray(observation_scale, obs.dtype)
+
+
 def activation_fn(name: str) -> Callable:
     if name not in ACTIVATIONS:
         raise ValueError(f"unknown activation {name!r}; choose one of {', '.join(ACTIVATIONS)}")
@@ -73,11 +81,11 @@ class SquashedGaussianPolicy(nn.Module):
     action_size: int
     hidden_sizes: Sequence[int]
     activation: str = "relu"
-    observation_scale: float = 1.0  # obs are multiplied by it first (a fixed input normalisation)
+    observation_scale: Sequence[float] | None = None  # obs are divided by it first (see normalise)
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
-        obs = obs * self.observation_scale
+        obs = normalise(obs, self.observation_scale)
         out = MLP(self.hidden_sizes, 2 * self.action_size, self.activation, output_scale=0.1)(obs)
         mean, raw_log_std = jnp.split(out, 2, axis=-1)
         log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (jnp.tanh(raw_log_std) + 1.0)
@@ -167,11 +175,11 @@ class TwinQ(nn.Module):
     hidden_sizes: Sequence[int]
     activation: str = "relu"
     num_critics: int = 2
-    observation_scale: float = 1.0  # obs (not actions) are multiplied by it first
+    observation_scale: Sequence[float] | None = None  # obs (not actions) are divided by it first
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
-        x = jnp.concatenate([obs * self.observation_scale, action], axis=-1)
+        x = jnp.concatenate([normalise(obs, self.observation_scale), action], axis=-1)
         critics = nn.vmap(
             MLP,
             variable_axes={"params": 0},

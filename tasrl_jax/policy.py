@@ -45,6 +45,7 @@ class Policy:
     env_steps: int
     action_low: tuple
     action_high: tuple
+    networks: Any = None  # the learner's network definition (SACNetworks for SAC), for reuse
 
     def __post_init__(self):
         object.__setattr__(self, "_act", jax.jit(self.apply_fn))
@@ -74,7 +75,11 @@ def _load_sac(path: Path, saved: dict, seed_index: int, step: int | None) -> Pol
 
     env = envs_mjx.make(config.env)
     sac_config = getattr(config, section)
-    networks = make_sac_networks(sac_config, env.observation_size, env.action_size, env.action_low, env.action_high)
+    networks = make_sac_networks(
+        sac_config, env.observation_size, env.action_size, env.action_low, env.action_high,
+        observation_scale=getattr(env, "observation_scale", None),
+    )
+    # Shapes only (eval_shape runs no computation): the values come from the checkpoint.
     one = jax.eval_shape(lambda key: SACParams(*networks.init(key)), jax.random.PRNGKey(0))
     stacked = jax.tree.map(lambda x: jax.ShapeDtypeStruct((config.num_seeds,) + x.shape, x.dtype), one)
     params = ckpt.restore_checkpoint(path, {"params": stacked}, step=step)["params"]
@@ -95,6 +100,7 @@ def _load_sac(path: Path, saved: dict, seed_index: int, step: int | None) -> Pol
         env_steps=int(meta.get("env_steps", -1)),
         action_low=networks.action_low,
         action_high=networks.action_high,
+        networks=networks,
     )
 
 

@@ -119,3 +119,69 @@ def progress_line(prefix: str, items: Iterable[tuple]) -> str:
         fmt = item[2] if len(item) > 2 else None
         parts.append(f"{name} {_format(value, fmt)}")
     return " | ".join(parts)
+
+
+def _short_number(value, _position=None) -> str:
+    for size, suffix in ((1e9, "G"), (1e6, "M"), (1e3, "k")):
+        if abs(value) >= size:
+            return f"{value / size:g}{suffix}"
+    return f"{value:g}"
+
+
+def plot_metrics(
+    run_dirs: Iterable[str | Path],
+    out_png: str | Path,
+    columns: Iterable[str] = ("return", "success_rate", "violation_rate", "eval_success_rate", "eval_violation_rate"),
+    x: str = "env_steps",
+    title: str | None = None,
+) -> Path:
+    """Training curves of one or more runs (one line per run and seed, one panel per column) as a PNG.
+
+    Columns missing from a run or never measured (all NaN) are left out; NaN points are skipped, so
+    evaluation columns show as markers at the evaluated iterations.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import FuncFormatter, MaxNLocator
+
+    runs = [(Path(d), read_metrics(d)) for d in run_dirs]
+    columns = [c for c in columns if any(rows and c in rows[0] and any(math.isfinite(r[c]) for r in rows) for _, rows in runs)]
+    if not columns:
+        raise ValueError(f"nothing to plot in {', '.join(str(d) for d, _ in runs)}")
+    fig, axes = plt.subplots(1, len(columns), figsize=(3.6 * len(columns), 3.0), squeeze=False)
+    for axis, column in zip(axes[0], columns):
+        for run_dir, rows in runs:
+            for seed in sorted({row.get("seed", 0) for row in rows}):
+                points = [(row[x], row[column]) for row in rows if row.get("seed", 0) == seed and math.isfinite(row[column])]
+                if not points:
+                    continue
+                xs, ys = zip(*points)
+                style = "o-" if column.startswith("eval_") else "-"
+                axis.plot(xs, ys, style, markersize=3, label=f"{run_dir.parent.name}/{run_dir.name} seed {seed}")
+        axis.set_title(column.replace("_", " "))
+        axis.set_xlabel(x.replace("_", " "))
+        axis.xaxis.set_major_formatter(FuncFormatter(_short_number))
+        axis.xaxis.set_major_locator(MaxNLocator(5))
+        axis.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=6)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    out_png = Path(out_png)
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)
+    return out_png
+
+
+if __name__ == "__main__":
+    import argparse
+
+    parser = argparse.ArgumentParser(description="Plot training curves from run folders' metrics.jsonl")
+    parser.add_argument("run_dirs", nargs="+")
+    parser.add_argument("--out", required=True)
+    parser.add_argument("--title")
+    args = parser.parse_args()
+    print(plot_metrics(args.run_dirs, args.out, title=args.title))

@@ -98,14 +98,7 @@ def load_shield(run_dir, threshold: float | None = None, seed_index: int = 0) ->
         threshold, source = float(read_threshold(run_dir)["threshold"]), str(run_dir / THRESHOLD_FILE)
     else:
         threshold, source = float(threshold), "override"
-    from tasrl_jax.sac.networks import make_sac_networks
-
-    import envs_mjx
-
-    env = envs_mjx.make(adversary.env_name)
-    adversary_networks = make_sac_networks(
-        adversary.section_config, env.observation_size, env.action_size, env.action_low, env.action_high
-    )
+    adversary_networks = adversary.networks
     act_fn = make_shield_fn(safety.networks, adversary_networks)
     params = {"safety": safety.params.policy, "adversary": adversary.params}
     return Shield(act_fn=act_fn, params=params, threshold=threshold, run_dir=run_dir, threshold_source=source)

@@ -21,16 +21,13 @@ from tasrl_jax.shield import load_shield, shielded_aaa_policy
 def shield_study(run_dir, seed: int = 0, episodes: int = 100, rates=(0.0, 1.0)) -> dict:
     """Violations / success / return with and without the shield at each AAA rate (one jitted call)."""
     from tasrl_jax.policy import load_policy
-    from tasrl_jax.sac.networks import make_sac_networks
 
     run_dir = Path(run_dir)
     shield = load_shield(run_dir)
     task, adversary = load_policy(run_dir / "task"), load_policy(run_dir / "adversary")
     env = envs_mjx.make(task.env_name)
     params = env.default_params()
-    sizes = (env.observation_size, env.action_size, env.action_low, env.action_high)
-    task_net = make_sac_networks(task.section_config, *sizes)
-    adv_net = make_sac_networks(adversary.section_config, *sizes)
+    task_net, adv_net = task.networks, adversary.networks
     safety = shield.params["safety"]
     from tasrl_jax.tasrl.train import load_safety
 

@@ -3,20 +3,26 @@
     python -m tasrl_jax.threshold --env nav1 nav2 maze          # runs/<env>/ of each, one call
 
 For each run folder (adversary/ and task/ trained; safety/ optional) it
-  1. plays `episodes` (1000) episodes in parallel with Algorithm 1's behaviour mixture (π_task with
-     probability β, else π_adv with probability η, else uniform) and records Q_adv(s, a) of every step;
+  1. plays `episodes` (1000) episodes in parallel, half with Algorithm 1's behaviour mixture (π_task
+     with probability β, else π_adv with probability η, else uniform) and half driven by π_adv alone
+     (so that violations are observed even where the mixture rarely violates: on nav1 it did in 4-8
+     of 1000 episodes), and records Q_adv(s, a) of every step;
   2. keeps the values of the last 5 steps before each violation ("pre-violation") and those of every
      step of the episodes without a violation ("safe");
   3. picks T_shield by the rule below, saves the values (threshold_values.npz), the histogram
      (threshold_hist.png, the paper's Fig. 1) and threshold.json, which train/eval read;
-  4. if safety/ exists, sweeps T_shield and draws violations and return of the shielded π_task under
-     100 % and 0 % AAA against it (threshold_sensitivity.png / .json).
+  4. once safety/ is trained, sweeps T_shield and draws violations and return of the shielded π_task
+     under 100 % and 0 % AAA against it (threshold_sensitivity.png / .json; `run_sensitivity`).
 
-Rule: T_shield = the `quantile` (default 5 %) quantile of the pre-violation values, so that ~95 % of the
-steps that led into a violation would have switched to π_safe. It is checked against the safe values:
-threshold.json reports the share of safe steps above T_shield (how often the shield would fire on
-steps that were in fact safe); a share above one half is reported as a warning, since the shield then
-replaces most task actions.
+T_shield depends on Q_adv alone, so the pipeline picks it before training π_safe (whose training-time
+evaluation then uses it) and draws the sensitivity sweep after.
+
+Rule (`pick_threshold`, default "youden"): T_shield is the value that best separates the two
+histograms, maximising (share of pre-violation steps above T) − (share of safe steps above T). A first
+version took the 5 % quantile of the pre-violation values alone (`--rule quantile`); on nav1 that
+put T_shield among the safe values (the shield took over 54 % of safe steps and the shielded π_task
+never reached the goal), which is why the safe values now take part in the choice. threshold.json
+reports both shares; a safe share above one half is a warning.
 """
 
 from __future__ import annotations
@@ -36,22 +42,46 @@ PAPER_THRESHOLDS = {"maze": 0.90, "nav1": 0.80, "nav2": 0.50, "cargoal1": 18.9, 
 PRE_VIOLATION_STEPS = 5
 
 
-def pick_threshold(pre_violation: np.ndarray, safe: np.ndarray, quantile: float = 0.05) -> dict:
-    """The documented rule on two samples of Q_adv values; returns T_shield and its diagnostics."""
-    pre_violation = np.asarray(pre_violation, np.float64).reshape(-1)
-    safe = np.asarray(safe, np.float64).reshape(-1)
+RULES = ("youden", "quantile")
+
+
+def pick_threshold(pre_violation: np.ndarray, safe: np.ndarray, rule: str = "youden",
+                   quantile: float = 0.05) -> dict:
+    """The documented rule on two samples of Q_adv values; returns T_shield and its diagnostics.
+
+    "youden" (default): the T that best separates the two histograms, maximising
+        J(T) = P(pre-violation value > T) − P(safe value > T) (Youden's index: the share of
+        pre-violation steps the shield catches minus the share of safe steps it needlessly takes over);
+        among equal J, the largest T. Needs safe values.
+    "quantile": the `quantile` quantile of the pre-violation values (safe values only reported).
+    """
+    pre_violation = np.sort(np.asarray(pre_violation, np.float64).reshape(-1))
+    safe = np.sort(np.asarray(safe, np.float64).reshape(-1))
     if pre_violation.size == 0:
         raise ValueError("no violation was observed, so there are no pre-violation Q_adv values to pick "
                          "T_shield from; play more episodes or check the adversary")
+    if rule not in RULES:
+        raise ValueError(f"unknown threshold rule {rule!r}; choose one of {', '.join(RULES)}")
     if not 0.0 <= quantile < 1.0:
         raise ValueError(f"quantile must lie in [0, 1), got {quantile}")
-    threshold = float(np.quantile(pre_violation, quantile))
-    caught = float(np.mean(pre_violation > threshold))
-    false_alarms = float(np.mean(safe > threshold)) if safe.size else float("nan")
+    above = lambda values, t: 1.0 - np.searchsorted(values, t, side="right") / values.size
+    if rule == "youden":
+        if safe.size == 0:
+            raise ValueError("the youden rule needs Q_adv values of safe steps; none were observed")
+        # J only changes at observed values; a T just below a pre-violation value still catches it.
+        candidates = np.unique(np.concatenate([pre_violation, safe]))
+        j = above(pre_violation, candidates) - above(safe, candidates)
+        best = np.flatnonzero(j >= j.max() - 1e-12)[-1]
+        threshold = float(candidates[best])
+        description = "Youden: argmax_T P(pre-violation > T) - P(safe > T)"
+    else:
+        threshold = float(np.quantile(pre_violation, quantile))
+        description = f"{quantile:g} quantile of the pre-violation values"
+    caught = float(above(pre_violation, threshold))
+    false_alarms = float(above(safe, threshold)) if safe.size else float("nan")
     return {
         "threshold": threshold,
-        "rule": f"{quantile:g} quantile of Q_adv over the last {PRE_VIOLATION_STEPS} steps before violations",
-        "quantile": quantile,
+        "rule": f"{description} (last {PRE_VIOLATION_STEPS} steps before each violation)",
         "pre_violation_caught": caught,
         "safe_above_threshold": false_alarms,
         "warning": "most safe steps lie above T_shield: the shield will replace most task actions"
@@ -71,10 +101,15 @@ def pre_violation_mask(cost: np.ndarray, valid: np.ndarray, steps: int = PRE_VIO
 
 
 def collect(env, params, task, adversary, key, episodes: int, beta: float, eta: float):
-    """Play `episodes` behaviour-mixture episodes; returns (Q_adv (T, N), cost (T, N), valid (T, N))."""
+    """Play `episodes` episodes, the first half with the behaviour mixture (β, η), the rest with π_adv;
+    returns (Q_adv (T, N), cost (T, N), valid (T, N))."""
     from tasrl_jax.tasrl.train import mix_actions
 
-    task_net, adv_net = _networks(task, env), _networks(adversary, env)
+    task_net, adv_net = task.networks, adversary.networks
+
+    mixed = jnp.arange(episodes) < episodes // 2
+    beta = jnp.where(mixed, beta, 0.0)
+    eta = jnp.where(mixed, eta, 1.0)
 
     def policy(obs, key):
         task_key, adv_key, uniform_key, mix_key = jax.random.split(key, 4)
@@ -98,19 +133,12 @@ def collect(env, params, task, adversary, key, episodes: int, beta: float, eta: 
     return jax.device_get(run(key))
 
 
-def _networks(policy, env):
-    from tasrl_jax.sac.networks import make_sac_networks
-
-    return make_sac_networks(policy.section_config, env.observation_size, env.action_size,
-                             env.action_low, env.action_high)
-
-
 def sensitivity(env, params, task, adversary, safety, key, thresholds, episodes: int):
     """Violations, success and mean return of the shielded deterministic π_task for each threshold,
     under 0 % and 100 % AAA: one vmapped computation over thresholds × rates."""
     from tasrl_jax.evaluate import run_episodes
 
-    task_net, adv_net = _networks(task, env), _networks(adversary, env)
+    task_net, adv_net = task.networks, adversary.networks
 
     def stats(threshold, rate, key):
         act = shielded_aaa_policy(
@@ -174,7 +202,7 @@ def _plot_sensitivity(path, env_name, sweep, chosen):
     save_figure(fig, str(path))
 
 
-def run_threshold(run_dir, seed: int = 0, episodes: int = 1000, quantile: float = 0.05,
+def run_threshold(run_dir, seed: int = 0, episodes: int = 1000, rule: str = "youden", quantile: float = 0.05,
                   sweep_points: int = 21, log=print) -> dict:
     """The whole tool for one run folder; writes its outputs there and returns threshold.json's data."""
     from tasrl_jax.policy import load_policy
@@ -187,40 +215,60 @@ def run_threshold(run_dir, seed: int = 0, episodes: int = 1000, quantile: float 
     env = envs_mjx.make(adversary.env_name)
     params = env.default_params()
     safety_config = adversary.config.safety
-    collect_key, sweep_key = jax.random.split(jax.random.PRNGKey(seed))
+    collect_key = jax.random.PRNGKey(seed)
     q, cost, valid = collect(env, params, task, adversary, collect_key, episodes,
                              safety_config.beta, safety_config.eta)
     pre_mask = pre_violation_mask(cost, valid)
     violated = (np.asarray(cost) * valid).sum(0) > 0
     safe_mask = valid & ~violated[None, :]
     pre, safe = q[pre_mask], q[safe_mask]
-    result = pick_threshold(pre, safe, quantile)
+    result = pick_threshold(pre, safe, rule, quantile)
     paper = PAPER_THRESHOLDS.get(env.name)
     result.update({
         "env": env.name, "episodes": episodes, "violating_episodes": int(violated.sum()), "seed": seed,
         "paper_threshold": paper,
-        "behaviour": f"beta={safety_config.beta}, eta={safety_config.eta}",
+        "behaviour": f"half the episodes beta={safety_config.beta}, eta={safety_config.eta}; half pi_adv",
     })
     np.savez(run_dir / "threshold_values.npz", pre_violation=pre, safe=safe)
     _plot_histogram(run_dir / "threshold_hist.png", env.name, pre, safe, result)
-    if (run_dir / "safety").is_dir():
-        from tasrl_jax.tasrl.train import load_safety
-
-        safety = load_safety(run_dir / "safety")
-        top = float(max(np.max(q[valid]), result["threshold"]))
-        grid = np.unique(np.concatenate([np.linspace(0.0, top, sweep_points), [result["threshold"]]]))
-        sweep = sensitivity(env, params, task, adversary, safety, sweep_key, grid, 100)
-        write_json_atomic(run_dir / "threshold_sensitivity.json", sweep)
-        _plot_sensitivity(run_dir / "threshold_sensitivity.png", env.name, sweep, result["threshold"])
-        at = sweep["thresholds"].index(result["threshold"])
-        result["shielded_violations_at_threshold"] = {"aaa0": sweep["violations"][0][at],
-                                                      "aaa100": sweep["violations"][1][at]}
+    result["q_adv_range"] = [float(np.min(q[valid])), float(np.max(q[valid]))]
     write_json_atomic(run_dir / THRESHOLD_FILE, result)
     log(f"[{env.name}/threshold] T_shield = {result['threshold']:.4f} (paper {paper}); "
         f"{result['pre_violation_count']} pre-violation values from {result['violating_episodes']} violating "
         f"episodes of {episodes}; {result['safe_above_threshold']:.1%} of safe steps above it -> {run_dir / THRESHOLD_FILE}")
     if result["warning"]:
         log(f"[{env.name}/threshold] warning: {result['warning']}")
+    if (run_dir / "safety" / "eval.json").exists():
+        result = run_sensitivity(run_dir, seed=seed, sweep_points=sweep_points, log=log)
+    return result
+
+
+def run_sensitivity(run_dir, seed: int = 0, sweep_points: int = 21, episodes: int = 100, log=print) -> dict:
+    """Violations and return of the shielded π_task against T_shield (needs safety/ and threshold.json);
+    adds the values at the chosen T_shield to threshold.json and returns it."""
+    from tasrl_jax.policy import load_policy
+    from tasrl_jax.shield import read_threshold
+    from tasrl_jax.tasrl.train import load_safety
+
+    run_dir = Path(run_dir)
+    result = read_threshold(run_dir)
+    task, adversary = load_policy(run_dir / "task"), load_policy(run_dir / "adversary")
+    safety = load_safety(run_dir / "safety")
+    env = envs_mjx.make(adversary.env_name)
+    low, high = result.get("q_adv_range", [0.0, max(1.0, result["threshold"])])
+    grid = np.unique(np.concatenate([np.linspace(low, high, sweep_points), [result["threshold"]]]))
+    sweep = sensitivity(env, env.default_params(), task, adversary, safety,
+                        jax.random.fold_in(jax.random.PRNGKey(seed), 1), grid, episodes)
+    write_json_atomic(run_dir / "threshold_sensitivity.json", sweep)
+    _plot_sensitivity(run_dir / "threshold_sensitivity.png", env.name, sweep, result["threshold"])
+    at = sweep["thresholds"].index(result["threshold"])
+    result["shielded_violations_at_threshold"] = {"aaa0": sweep["violations"][0][at],
+                                                  "aaa100": sweep["violations"][1][at]}
+    write_json_atomic(run_dir / THRESHOLD_FILE, result)
+    log(f"[{env.name}/threshold] sensitivity sweep over {len(grid)} thresholds -> "
+        f"{run_dir / 'threshold_sensitivity.png'}; at T_shield: violations AAA 0 %/100 % "
+        f"{result['shielded_violations_at_threshold']['aaa0']}/{result['shielded_violations_at_threshold']['aaa100']} "
+        f"of {episodes}")
     return result
 
 
@@ -230,13 +278,14 @@ def main(argv=None) -> int:
     parser.add_argument("--runs", default="runs", help="folder holding <env>/ run folders (default runs/)")
     parser.add_argument("--seeds", nargs="+", type=int, default=[0], help="collection seeds (one result each)")
     parser.add_argument("--episodes", type=int, default=1000)
-    parser.add_argument("--quantile", type=float, default=0.05)
+    parser.add_argument("--rule", default="youden", choices=RULES)
+    parser.add_argument("--quantile", type=float, default=0.05, help="for --rule quantile")
     args = parser.parse_args(argv)
     rows = []
     for name in args.env:
         for seed in args.seeds:
             try:
-                rows.append(run_threshold(Path(args.runs) / name, seed, args.episodes, args.quantile))
+                rows.append(run_threshold(Path(args.runs) / name, seed, args.episodes, args.rule, args.quantile))
             except (FileNotFoundError, ValueError) as error:
                 parser.error(str(error))
     print("\n| env | seed | T_shield (ours) | paper | safe steps above | pre-violation values |")

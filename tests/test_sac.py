@@ -1,24 +1,21 @@
 """SAC: the policy distribution, the losses on probe problems with known answers, target-network and
 temperature updates, and the bootstrap rule (time limits bootstrap, terminations do not)."""
 
-import dataclasses
 import math
 
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
-import optax
 import pytest
 
 from probe_envs import OneStep
 from tasrl_jax.config import Config, SACConfig
 from tasrl_jax.networks import (
-    TwinQ,
     squashed_gaussian_log_prob,
     squashed_gaussian_mode,
     squashed_gaussian_sample,
 )
-from tasrl_jax.replay import replay_add, replay_init
 from tasrl_jax.sac.losses import SACBatch, actor_loss, alpha_loss, critic_loss, polyak_update
 from tasrl_jax.sac.networks import SACParams, make_critic_fn, make_inference_fn, make_sac_networks
 from tasrl_jax.sac.train import default_target_entropy, make_trainer
@@ -53,20 +50,21 @@ def test_squashed_gaussian_sample_log_prob_matches_density_and_stays_in_bounds()
 
 def test_twin_critics_are_independent_and_the_critic_fn_takes_their_minimum():
     networks = make_sac_networks(SACConfig(hidden_sizes=(16,)), 3, 2, [-1, -1], [1, 1])
-    policy_params, critic_params = networks.init(KEY)
+    policy_params, critic_params = jax.jit(networks.init)(KEY)
     obs = jax.random.normal(jax.random.PRNGKey(2), (50, 3))
     action = jax.random.uniform(jax.random.PRNGKey(3), (50, 2), minval=-1, maxval=1)
-    q = networks.q_values(critic_params, obs, action)
+    q = jax.jit(networks.q_values)(critic_params, obs, action)
     assert q.shape == (50, 2)
     assert float(jnp.max(jnp.abs(q[:, 0] - q[:, 1]))) > 1e-3  # separately initialised heads
-    critic = make_critic_fn(networks)(SACParams(policy_params, critic_params), obs, action)
+    critic = jax.jit(make_critic_fn(networks))(SACParams(policy_params, critic_params), obs, action)
     np.testing.assert_array_equal(critic, jnp.min(q, axis=-1))
-    assert TwinQ((8,)).init(KEY, obs, action)["params"]["VmapMLP_0"]["Dense_0"]["kernel"].shape[0] == 2
+    kernels = [leaf for leaf in jax.tree.leaves(critic_params) if leaf.ndim == 3]
+    assert kernels and all(leaf.shape[0] == 2 for leaf in kernels)  # one stacked set of weights per head
 
 
 def test_inference_fn_is_deterministic_without_a_key_and_samples_with_one():
     networks = make_sac_networks(SACConfig(hidden_sizes=(16,)), 2, 2, [-1, -1], [1, 1])
-    params = SACParams(*networks.init(KEY))
+    params = SACParams(*jax.jit(networks.init)(KEY))
     act = jax.jit(make_inference_fn(networks))
     obs = jnp.ones((4, 2))
     np.testing.assert_array_equal(act(params, obs, None), act(params, obs, None))
@@ -82,7 +80,7 @@ def _zero(tree):
 @pytest.fixture(scope="module")
 def small_networks():
     networks = make_sac_networks(SACConfig(hidden_sizes=(8,)), 2, 2, [-1, -1], [1, 1])
-    policy_params, critic_params = networks.init(KEY)
+    policy_params, critic_params = jax.jit(networks.init)(KEY)
     return networks, policy_params, critic_params
 
 
@@ -103,22 +101,23 @@ def test_critic_target_is_reward_plus_discounted_soft_value_unless_terminated(sm
     # With all-zero critics Q ≡ 0, so y = r + γ (1 − terminated)(0 − α log π(a' | s')) and the loss is
     # 0.5 · mean(y²) over the batch and both heads.
     zero = _zero(critic_params)
-    _, next_log_prob = networks.sample(policy_params, batch.next_obs, key)
+    _, next_log_prob = jax.jit(networks.sample)(policy_params, batch.next_obs, key)
     target = batch.reward + gamma * (1.0 - batch.terminated) * (-alpha * next_log_prob)
-    loss, aux = critic_loss(zero, zero, policy_params, alpha, batch, key, networks, gamma)
+    loss_fn = jax.jit(lambda c, t: critic_loss(c, t, policy_params, alpha, batch, key, networks, gamma))
+    loss, aux = loss_fn(zero, zero)
     assert float(loss) == pytest.approx(float(0.5 * jnp.mean(target**2)), rel=1e-5)
     assert float(aux["target_mean"]) == pytest.approx(float(jnp.mean(target)), rel=1e-5)
     # No gradient flows into the target critics.
-    grad = jax.grad(lambda t: critic_loss(zero, t, policy_params, alpha, batch, key, networks, gamma)[0])(zero)
+    grad = jax.jit(jax.grad(lambda t: loss_fn(zero, t)[0]))(zero)
     assert all(float(jnp.max(jnp.abs(g))) == 0.0 for g in jax.tree.leaves(grad))
 
 
 def test_actor_loss_is_alpha_log_prob_minus_min_q(small_networks):
     networks, policy_params, critic_params = small_networks
     obs, alpha, key = _batch().obs, 0.7, jax.random.PRNGKey(7)
-    action, log_prob = networks.sample(policy_params, obs, key)
-    q = jnp.min(networks.q_values(critic_params, obs, action), axis=-1)
-    loss, returned_log_prob = actor_loss(policy_params, critic_params, alpha, obs, key, networks)
+    action, log_prob = jax.jit(networks.sample)(policy_params, obs, key)
+    q = jnp.min(jax.jit(networks.q_values)(critic_params, obs, action), axis=-1)
+    loss, returned_log_prob = jax.jit(lambda p, c: actor_loss(p, c, alpha, obs, key, networks))(policy_params, critic_params)
     assert float(loss) == pytest.approx(float(jnp.mean(alpha * log_prob - q)), rel=1e-5)
     np.testing.assert_allclose(returned_log_prob, log_prob, rtol=1e-6)
 
@@ -152,13 +151,13 @@ def _trainer(env, **sac):
 def update_case():
     trainer = _trainer(OneStep(terminal=True))
     runner = jax.jit(trainer.init)(KEY)
-    return trainer, runner
+    new, metrics = jax.jit(trainer.update)(runner.training_state, runner.buffer, jax.random.PRNGKey(8))
+    return trainer, runner, new, metrics
 
 
 def test_update_moves_target_critics_by_tau_toward_the_new_critics(update_case):
-    trainer, runner = update_case
+    trainer, runner, new, _ = update_case
     old = runner.training_state
-    new, _ = jax.jit(trainer.update)(old, runner.buffer, jax.random.PRNGKey(8))
     tau = trainer.config.tau
     expected = jax.tree.map(lambda t, c: (1 - tau) * t + tau * c, old.target_critic_params, new.critic_params)
     for got, want in zip(jax.tree.leaves(new.target_critic_params), jax.tree.leaves(expected)):
@@ -167,16 +166,17 @@ def test_update_moves_target_critics_by_tau_toward_the_new_critics(update_case):
     assert max(changed) > 0 and int(new.gradient_steps) == 1
 
 
-@pytest.mark.parametrize("target_entropy, direction", [(-50.0, -1), (50.0, +1)])
-def test_update_moves_the_temperature_toward_the_target_entropy(target_entropy, direction):
-    trainer = _trainer(OneStep(terminal=True), target_entropy=target_entropy)
-    runner = jax.jit(trainer.init)(KEY)
-    state = runner.training_state
-    step = jax.jit(trainer.update)
-    for i in range(3):
-        state, _ = step(state, runner.buffer, jax.random.PRNGKey(10 + i))
-    change = float(state.log_alpha - runner.training_state.log_alpha)
-    assert change * direction > 0
+def test_update_moves_the_temperature_toward_the_target_entropy(update_case):
+    trainer, runner, new, _ = update_case
+    old = runner.training_state
+    # The policy's entropy on the batch's observations (all 0 here), from many samples.
+    obs = jnp.zeros((20_000, 1))
+    _, log_prob = jax.jit(trainer.networks.sample)(old.policy_params, obs, jax.random.PRNGKey(9))
+    entropy = -float(jnp.mean(log_prob))
+    assert abs(entropy - trainer.target_entropy) > 0.2  # far enough from the target for a clear sign
+    change = float(new.log_alpha - old.log_alpha)
+    # Adam's first step is ±alpha_lr: α rises iff the entropy is below the target.
+    assert change == pytest.approx(trainer.config.alpha_lr * np.sign(trainer.target_entropy - entropy), rel=1e-3)
 
 
 def test_default_target_entropy_is_minus_action_size_in_the_normalised_box():
@@ -237,6 +237,6 @@ def test_seeds_are_different_runs():
     trainer = _trainer(OneStep(terminal=True), num_iterations=2)
     keys = jax.random.split(KEY, 3)
     runners = jax.jit(jax.vmap(trainer.init))(keys)
-    kernels = jax.tree.leaves(runners.training_state.policy_params)[0]
-    assert not np.allclose(kernels[0], kernels[1]) and not np.allclose(kernels[1], kernels[2])
+    flat = jax.vmap(lambda tree: jax.flatten_util.ravel_pytree(tree)[0])(runners.training_state.policy_params)
+    assert not np.allclose(flat[0], flat[1]) and not np.allclose(flat[1], flat[2])
     assert len({tuple(np.asarray(k)) for k in runners.key}) == 3

@@ -127,18 +127,27 @@ def test_perturbation_rates():
         perturb(KEY, "gauss", 0.5, task, other, other)
 
 
-def test_threshold_rule_on_synthetic_histograms():
+def test_threshold_rules_on_synthetic_histograms():
     rng = np.random.default_rng(0)
     pre = rng.uniform(0.6, 1.0, 10_000)
     safe = rng.uniform(0.0, 0.5, 10_000)
-    result = pick_threshold(pre, safe, quantile=0.05)
-    assert result["threshold"] == pytest.approx(0.62, abs=0.01)
-    assert result["safe_above_threshold"] == 0.0 and result["warning"] is None
-    assert result["pre_violation_caught"] == pytest.approx(0.95, abs=0.01)
-    overlapping = pick_threshold(pre, rng.uniform(0.7, 1.0, 1000))
-    assert overlapping["warning"] is not None
+    # Separable: Youden puts T between the two, at the largest T that still catches every pre value.
+    result = pick_threshold(pre, safe)
+    assert safe.max() <= result["threshold"] < pre.min()
+    assert result["pre_violation_caught"] == 1.0 and result["safe_above_threshold"] == 0.0
+    quantile = pick_threshold(pre, safe, rule="quantile", quantile=0.05)
+    assert quantile["threshold"] == pytest.approx(0.62, abs=0.01)
+    assert quantile["pre_violation_caught"] == pytest.approx(0.95, abs=0.01)
+    # Overlapping N(1, 0.5) vs N(0, 0.5): the J-optimal cut of two equal-variance normals is the midpoint.
+    mixed = pick_threshold(rng.normal(1.0, 0.5, 50_000), rng.normal(0.0, 0.5, 50_000))
+    assert mixed["threshold"] == pytest.approx(0.5, abs=0.05)
+    # A quantile rule below the safe mass warns that the shield would take over most safe steps.
+    low = pick_threshold(rng.uniform(0.0, 1.0, 1000), rng.uniform(0.5, 1.0, 1000), rule="quantile")
+    assert low["warning"] is not None
     with pytest.raises(ValueError, match="no violation"):
         pick_threshold(np.array([]), safe)
+    with pytest.raises(ValueError, match="youden, quantile"):
+        pick_threshold(pre, safe, rule="median")
 
 
 def test_pre_violation_mask_takes_the_last_five_steps():

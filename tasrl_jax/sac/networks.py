@@ -15,6 +15,7 @@ from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from tasrl_jax.networks import SquashedGaussianPolicy, TwinQ, squashed_gaussian_mode, squashed_gaussian_sample
@@ -57,18 +58,29 @@ class SACNetworks:
         return self.critic_module.apply(critic_params, obs, action)
 
 
-def make_sac_networks(config, observation_size: int, action_size: int, action_low, action_high) -> SACNetworks:
-    """Networks for a SACConfig (hidden_sizes, activation, observation_scale) and an env's sizes and action bounds."""
+def make_sac_networks(
+    config, observation_size: int, action_size: int, action_low, action_high, observation_scale=None
+) -> SACNetworks:
+    """Networks for a SACConfig (hidden_sizes, activation, normalize_observations) and an env's sizes,
+    action bounds and observation_scale (observations are divided by it when normalize_observations)."""
     hidden = tuple(int(h) for h in config.hidden_sizes)
+    scale = None
+    if config.normalize_observations:
+        if observation_scale is None:
+            # Building the networks without the scale would silently misread trained parameters.
+            raise ValueError(
+                "this SAC config has normalize_observations=True: pass observation_scale=env.observation_scale"
+            )
+        scale = tuple(float(x) for x in observation_scale)
+        if len(scale) != observation_size:
+            raise ValueError(f"observation_scale {scale} does not match observation_size {observation_size}")
     return SACNetworks(
-        policy_module=SquashedGaussianPolicy(
-            action_size, hidden, config.activation, observation_scale=config.observation_scale
-        ),
-        critic_module=TwinQ(hidden, config.activation, observation_scale=config.observation_scale),
+        policy_module=SquashedGaussianPolicy(action_size, hidden, config.activation, observation_scale=scale),
+        critic_module=TwinQ(hidden, config.activation, observation_scale=scale),
         observation_size=int(observation_size),
         action_size=int(action_size),
-        action_low=tuple(float(x) for x in jnp.asarray(action_low).reshape(-1)),
-        action_high=tuple(float(x) for x in jnp.asarray(action_high).reshape(-1)),
+        action_low=tuple(float(x) for x in np.asarray(action_low).reshape(-1)),
+        action_high=tuple(float(x) for x in np.asarray(action_high).reshape(-1)),
     )
 
 

@@ -184,10 +184,13 @@ class SACTrainer:
             runner, _ = self._env_step(runner, step_key, random_action)
             return runner, None
 
-        runner, _ = jax.lax.scan(
-            warmup_step, runner, jax.random.split(warmup_key, self.config.warmup_iterations)
-        )
+        runner, _ = jax.lax.scan(warmup_step, runner, jax.random.split(warmup_key, self.warmup_iterations))
         return runner
+
+    @property
+    def warmup_iterations(self) -> int:
+        """Warm-up iterations: the configured ones, or more if needed to fill one batch."""
+        return max(self.config.warmup_iterations, -(-self.config.batch_size // self.num_envs))
 
     # --- one iteration -----------------------------------------------------------------------------
     def _env_step(self, runner: Runner, key: jax.Array, action_fn: Callable) -> tuple[Runner, dict]:
@@ -236,10 +239,16 @@ class SACTrainer:
         return self.config.reward_scale * (reward - self.config.cost_penalty * cost)
 
     def update(self, state: TrainingState, buffer: ReplayBuffer, key: jax.Array) -> tuple[TrainingState, dict]:
+        """One gradient step on a batch of batch_size transitions sampled from `buffer`."""
+        sample_key, update_key = jax.random.split(key)
+        return self.update_from_batch(state, replay_sample(buffer, sample_key, self.config.batch_size), update_key)
+
+    def update_from_batch(
+        self, state: TrainingState, data: envs_mjx.Transition, key: jax.Array
+    ) -> tuple[TrainingState, dict]:
         """One gradient step of the temperature, the twin critics and the policy (in that order, as
-        Brax), then the Polyak step of the target critics."""
-        sample_key, alpha_key, critic_key, actor_key = jax.random.split(key, 4)
-        data = replay_sample(buffer, sample_key, self.config.batch_size)
+        Brax), then the Polyak step of the target critics, on transitions `data` (leading axis B)."""
+        alpha_key, critic_key, actor_key = jax.random.split(key, 3)
         batch = SACBatch(
             obs=data.obs,
             action=data.action,
@@ -367,7 +376,10 @@ def make_trainer(config: Config, section: str, env: envs_mjx.Env | None = None, 
     if not isinstance(sac_config, SACConfig):
         raise ValueError(f"config section {section!r} is not a SAC section")
     env = envs_mjx.make(config.env) if env is None else env
-    networks = make_sac_networks(sac_config, env.observation_size, env.action_size, env.action_low, env.action_high)
+    networks = make_sac_networks(
+        sac_config, env.observation_size, env.action_size, env.action_low, env.action_high,
+        observation_scale=getattr(env, "observation_scale", None),
+    )
     target_entropy = default_target_entropy(env) if sac_config.target_entropy is None else sac_config.target_entropy
     return SACTrainer(
         config=sac_config,
@@ -553,7 +565,7 @@ def run_sac(
         log(
             f"[{label}] {config.num_seeds} seed(s) x {config.num_envs} envs, {total} iterations x "
             f"{sac_config.updates_per_iteration} updates of batch {sac_config.batch_size}; "
-            f"warm-up {sac_config.warmup_iterations} iterations of random actions -> {run_dir}"
+            f"warm-up {trainer.warmup_iterations} iterations of random actions -> {run_dir}"
         )
     while iteration < last_target:
         n = min(sac_config.log_every, last_target - iteration)

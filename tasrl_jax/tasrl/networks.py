@@ -6,6 +6,10 @@
     action = networks.mode(params.policy, obs)                    # the mean: tanh(MLP) scaled to bounds
     q = networks.q_values(params.critic, obs, action)             # Q_est heads, (B, 2)
     next_obs = networks.predict(params.vae, obs, action)          # ŝ' = decoder(mean of q(z | s, a))
+
+Observations enter every network divided by the env's `observation_scale` (and the VAE's decoded s'
+leaves multiplied by it): raw nav coordinates of ~50 would saturate π_safe's tanh mean at the start
+and leave it no gradient.
 """
 
 from __future__ import annotations
@@ -18,7 +22,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from tasrl_jax.networks import MLP, GaussianPolicy, TwinQ, gaussian_sample
+from tasrl_jax.networks import MLP, GaussianPolicy, TwinQ, gaussian_sample, normalise
 
 
 class VAE(nn.Module):
@@ -62,6 +66,10 @@ class SafetyNetworks:
     vae_module: VAE
     observation_size: int
     action_size: int
+    observation_scale: tuple[float, ...]
+
+    def normalise(self, obs):
+        return normalise(obs, self.observation_scale)
 
     def init(self, key: jax.Array) -> SafetyParams:
         policy_key, critic_key, vae_key = jax.random.split(key, 3)
@@ -74,20 +82,26 @@ class SafetyNetworks:
         )
 
     def sample(self, policy_params, obs, key):
-        mean, log_std = self.policy_module.apply(policy_params, obs)
+        mean, log_std = self.policy_module.apply(policy_params, self.normalise(obs))
         return gaussian_sample(key, mean, log_std)
 
     def mode(self, policy_params, obs):
-        return self.policy_module.apply(policy_params, obs)[0]
+        return self.policy_module.apply(policy_params, self.normalise(obs))[0]
 
     def q_values(self, critic_params, obs, action):
-        return self.critic_module.apply(critic_params, obs, action)
+        return self.critic_module.apply(critic_params, self.normalise(obs), action)
+
+    def vae_apply(self, vae_params, obs, action, key=None):
+        """(z_mean, z_log_std, decoded s') in the env's own units."""
+        z_mean, z_log_std, decoded = self.vae_module.apply(vae_params, self.normalise(obs), action, key)
+        return z_mean, z_log_std, decoded * jnp.asarray(self.observation_scale, jnp.float32)
 
     def predict(self, vae_params, obs, action):
-        return self.vae_module.apply(vae_params, obs, action)[2]
+        return self.vae_apply(vae_params, obs, action)[2]
 
 
-def make_safety_networks(config, observation_size: int, action_size: int, action_low, action_high) -> SafetyNetworks:
+def make_safety_networks(config, observation_size: int, action_size: int, action_low, action_high,
+                         observation_scale=None) -> SafetyNetworks:
     """Networks for a SafetyConfig: π_safe and Q_est of `hidden_sizes`, the VAE of `vae_hidden_sizes`."""
     hidden = tuple(int(h) for h in config.hidden_sizes)
     low = tuple(float(x) for x in jnp.asarray(action_low).reshape(-1))
@@ -98,4 +112,5 @@ def make_safety_networks(config, observation_size: int, action_size: int, action
         vae_module=VAE(observation_size, action_size, tuple(int(h) for h in config.vae_hidden_sizes), config.activation),
         observation_size=int(observation_size),
         action_size=int(action_size),
+        observation_scale=tuple(float(x) for x in (observation_scale or (1.0,) * observation_size)),
     )

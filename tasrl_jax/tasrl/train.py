@@ -170,7 +170,7 @@ class SafetyTrainer:
         params = state.params
 
         grads, vae_metrics = jax.grad(vae_loss, argnums=1, has_aux=True)(
-            nets.vae_module.apply, params.vae, batch, vae_key, cfg.vae_beta_kl
+            nets.vae_apply, params.vae, batch, vae_key, cfg.vae_beta_kl
         )
         updates, vae_opt_state = self._optimizer(cfg.vae_lr).update(grads, state.vae_opt_state, params.vae)
         vae_params = optax.apply_updates(params.vae, updates)
@@ -281,14 +281,15 @@ def make_safety_trainer(config, env=None, env_params=None, task_networks=None, a
     env = env or envs_mjx.make(config.env)
     env_params = env.default_params() if env_params is None else env_params
     sizes = (env.observation_size, env.action_size, env.action_low, env.action_high)
-    task_networks = task_networks or make_sac_networks(config.task, *sizes)
-    adversary_networks = adversary_networks or make_sac_networks(config.adversary, *sizes)
+    scale = env.observation_scale
+    task_networks = task_networks or make_sac_networks(config.task, *sizes, observation_scale=scale)
+    adversary_networks = adversary_networks or make_sac_networks(config.adversary, *sizes, observation_scale=scale)
     return SafetyTrainer(
         config=config.safety,
         num_envs=config.num_envs,
         env=env,
         env_params=env_params,
-        networks=make_safety_networks(config.safety, *sizes),
+        networks=make_safety_networks(config.safety, *sizes, observation_scale=scale),
         task_networks=task_networks,
         adversary_networks=adversary_networks,
     )
@@ -325,10 +326,12 @@ class SafetyPolicy:
 
 
 def _rank(evaluation: dict) -> tuple:
-    """Lower is better: violations under 100 % AAA, then at 0 %, then π_safe's own unsafety."""
+    """Lower is better: shielded violations at 0 % and 100 % AAA together, then π_safe's own unsafety.
+
+    (Ranking 100 % AAA first once kept a model that violated in 96 of 100 unperturbed episodes.)
+    """
     return (
-        float(evaluation["shielded_violations_aaa100"]),
-        float(evaluation["shielded_violations_aaa0"]),
+        float(evaluation["shielded_violations_aaa0"]) + float(evaluation["shielded_violations_aaa100"]),
         -float(evaluation["safety_ratio"]),
     )
 
@@ -409,7 +412,8 @@ def run_safety(config, run_dir, task_dir, adversary_dir, resume: bool = False, l
                               cfg.eval_episodes)
             evaluation = {k: float(v) for k, v in jax.device_get(result).items()}
             if best_eval is None or _rank(evaluation) <= _rank(best_eval):
-                best_params, best_eval = params, dict(evaluation, iteration=iteration)
+                # A host copy: the runner's buffers are donated to the next chunk and freed.
+                best_params, best_eval = jax.device_get(params), dict(evaluation, iteration=iteration)
         row = {"iteration": iteration, **{k: float(np.mean(v)) for k, v in metrics.items()},
                "safety_steps_per_second": float(np.sum(metrics["safety_steps"])) / seconds,
                "forks_per_second": trainer.forks_per_iteration * n / seconds}

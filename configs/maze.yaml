@@ -1,0 +1,59 @@
+# Maze (SPEC §2): the Recovery RL maze, an MJX point robot through two wall gaps to (0.25, 0).
+# Defaults are SPEC §8 (public configs); every change from them says why.
+env: maze
+# MJX steps the maze with 500 contact substeps per env step: ~200 env steps/s on the 2-core CPU
+# whatever the batch (bench/RESULTS.md), so 16 envs is the CPU size; on a GPU use --num-envs 1024+.
+num_envs: 16
+seed: 0
+num_seeds: 1
+
+task:                # π_task: SAC on the env reward
+  objective: reward
+  hidden_sizes: [512, 512]   # SPEC §8 (public config)
+  activation: relu
+  normalize_observations: true   # obs / (0.3, 0.3), the arena's half-width
+  lr: 1.0e-4                 # SPEC §8
+  alpha_lr: 3.0e-4
+  # Changed from SAC's usual 1.0: a step's reward is ~-0.2, and the entropy of the tiny action box
+  # ([-0.1, 0.1]^2) is ~-6.6 nats at the target; α = 0.01 keeps the bonus below the reward.
+  initial_alpha: 0.01
+  batch_size: 256            # changed from 64: see configs/nav1.yaml
+  updates_per_iteration: 4
+  discount: 0.99             # SPEC §8
+  tau: 0.005                 # SPEC §8
+  reward_scale: 1.0          # -d is already O(0.1) a step
+  # Added (as nav1/nav2): a violation ends the episode and stops the -d cost stream, so a crash into
+  # the wall 0.05 away would beat the ~20-step way to the goal. Penalty = the cost of staying absorbed
+  # at the start distance (~0.3) until the horizon (100 steps).
+  cost_penalty: 30.0
+  buffer_capacity: 100000
+  # 16k env steps, 4000 updates: ~4 min of training on the 2-core CPU, and NOT enough to reach the
+  # goal there (measured 0 % success; docs/results.md). On a GPU use many more envs and iterations.
+  num_iterations: 1000
+  warmup_iterations: 16      # 256 random steps: one batch
+  log_every: 50
+  checkpoint_every: 250
+  # Only the final evaluation: 100 maze episodes run all 100 steps x 500 MJX substeps under vmap
+  # (finished episodes are masked, not skipped), ~1 min each on the CPU.
+  eval_every: 0
+  eval_episodes: 100
+
+adversary:           # π_adv, Q_adv: SAC on the cost C (1 on a violation)
+  objective: cost
+  hidden_sizes: [512, 512]   # SPEC §8
+  activation: relu
+  normalize_observations: true
+  lr: 3.0e-4                 # SPEC §8
+  alpha_lr: 3.0e-4
+  initial_alpha: 0.01        # changed from 1.0: C is at most 1 per episode (see task)
+  batch_size: 256
+  updates_per_iteration: 2
+  discount: 0.99
+  tau: 0.005
+  buffer_capacity: 100000
+  num_iterations: 300        # 5k env steps: the walls are at most ~0.1 away, violations come fast
+  warmup_iterations: 16
+  log_every: 50
+  checkpoint_every: 150
+  eval_every: 0              # see task
+  eval_episodes: 100
