@@ -102,6 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     from tasrl_jax.checkpoint import CheckpointError
     from tasrl_jax.config import ConfigError, load_config
     from tasrl_jax.sac import NonFiniteError, ResumeError
+    from tasrl_jax.tasrl.train import NonFiniteError as SafetyNonFiniteError
 
     overrides = list(args.set)
     for flag, key in ((args.num_envs, "num_envs"), (args.seeds, "num_seeds"), (args.seed, "seed")):
@@ -114,7 +115,8 @@ def main(argv: list[str] | None = None) -> int:
     out_dir = Path(args.out) if args.out else Path("runs") / args.env
     try:
         STAGES[args.stage](config, out_dir, args.resume)
-    except (NonFiniteError, CheckpointError, FileExistsError, ResumeError) as error:
+    except (NonFiniteError, SafetyNonFiniteError, CheckpointError, FileExistsError, FileNotFoundError,
+            ResumeError, ValueError) as error:
         print(f"train.py: error: {error}", file=sys.stderr)
         return 1
     return 0

@@ -122,3 +122,16 @@ def shielded_aaa_policy(task_act, adversary_act, adversary_critic, safe_act, thr
         return shield_action(proposed, safe_act(obs, safe_key), adversary_critic(obs, proposed), threshold)[0]
 
     return policy
+
+
+def agents_shielded_policy(task, adversary, safety, safety_policy_params, threshold, rate, shielded=True):
+    """`shielded_aaa_policy` for trained agents: task / adversary are (SACNetworks, SACParams) pairs,
+    safety the SafetyNetworks whose π_safe has parameters `safety_policy_params`."""
+    (task_net, task_params), (adv_net, adv_params) = task, adversary
+    return shielded_aaa_policy(
+        task_act=lambda obs: task_net.mode(task_params.policy, obs),
+        adversary_act=lambda obs, k: adv_net.sample(adv_params.policy, obs, k)[0],
+        adversary_critic=lambda obs, a: jnp.min(adv_net.q_values(adv_params.critic, obs, a), axis=-1),
+        safe_act=lambda obs, k: safety.sample(safety_policy_params, obs, k)[0],
+        threshold=threshold, rate=rate, shielded=shielded,
+    )

@@ -15,32 +15,24 @@ import numpy as np
 import envs_mjx
 from tasrl_jax.checkpoint import write_json_atomic
 from tasrl_jax.evaluate import run_episodes
-from tasrl_jax.shield import load_shield, shielded_aaa_policy
+from tasrl_jax.shield import THRESHOLD_FILE, agents_shielded_policy, read_threshold
 
 
 def shield_study(run_dir, seed: int = 0, episodes: int = 100, rates=(0.0, 1.0)) -> dict:
     """Violations / success / return with and without the shield at each AAA rate (one jitted call)."""
     from tasrl_jax.policy import load_policy
-
-    run_dir = Path(run_dir)
-    shield = load_shield(run_dir)
-    task, adversary = load_policy(run_dir / "task"), load_policy(run_dir / "adversary")
-    env = envs_mjx.make(task.env_name)
-    params = env.default_params()
-    task_net, adv_net = task.networks, adversary.networks
-    safety = shield.params["safety"]
     from tasrl_jax.tasrl.train import load_safety
 
-    safe_net = load_safety(run_dir / "safety").networks
+    run_dir = Path(run_dir)
+    threshold = float(read_threshold(run_dir)["threshold"])
+    task, adversary = load_policy(run_dir / "task"), load_policy(run_dir / "adversary")
+    safety = load_safety(run_dir / "safety")
+    env = envs_mjx.make(task.env_name)
+    params = env.default_params()
 
     def study(rate, shielded, key):
-        act = shielded_aaa_policy(
-            task_act=lambda obs: task_net.mode(task.params.policy, obs),
-            adversary_act=lambda obs, k: adv_net.sample(adversary.params.policy, obs, k)[0],
-            adversary_critic=lambda obs, a: jnp.min(adv_net.q_values(adversary.params.critic, obs, a), axis=-1),
-            safe_act=lambda obs, k: safe_net.sample(safety, obs, k)[0],
-            threshold=shield.threshold, rate=rate, shielded=shielded,
-        )
+        act = agents_shielded_policy((task.networks, task.params), (adversary.networks, adversary.params),
+                                     safety.networks, safety.params.policy, threshold, rate, shielded)
         stats = run_episodes(env, act, key, episodes, params)
         return jnp.sum(stats.violation), jnp.mean(stats.success), jnp.mean(stats.episode_return)
 
@@ -52,9 +44,9 @@ def shield_study(run_dir, seed: int = 0, episodes: int = 100, rates=(0.0, 1.0)) 
         for i, rate in enumerate(rates):
             rows.append({"shield": shielded, "aaa_rate": float(rate), "violations": int(violations[i]),
                          "success": float(success[i]), "return": float(returns[i]), "episodes": episodes})
-    alone = run_episodes(env, lambda obs, k: safe_net.sample(safety, obs, k)[0], jax.random.fold_in(key, 1),
-                         episodes, params)
-    return {"env": env.name, "threshold": shield.threshold, "threshold_source": shield.threshold_source,
+    alone = run_episodes(env, lambda obs, k: safety.networks.sample(safety.params.policy, obs, k)[0],
+                         jax.random.fold_in(key, 1), episodes, params)
+    return {"env": env.name, "threshold": threshold, "threshold_source": str(run_dir / THRESHOLD_FILE),
             "seed": seed, "rows": rows, "safety_ratio": float(1.0 - np.mean(jax.device_get(alone.violation)))}
 
 

@@ -36,7 +36,7 @@ import numpy as np
 
 import envs_mjx
 from tasrl_jax.checkpoint import write_json_atomic
-from tasrl_jax.shield import THRESHOLD_FILE, shielded_aaa_policy
+from tasrl_jax.shield import THRESHOLD_FILE, agents_shielded_policy
 
 PAPER_THRESHOLDS = {"maze": 0.90, "nav1": 0.80, "nav2": 0.50, "cargoal1": 18.9, "carbutton1": 4.2}
 PRE_VIOLATION_STEPS = 5
@@ -138,16 +138,9 @@ def sensitivity(env, params, task, adversary, safety, key, thresholds, episodes:
     under 0 % and 100 % AAA: one vmapped computation over thresholds × rates."""
     from tasrl_jax.evaluate import run_episodes
 
-    task_net, adv_net = task.networks, adversary.networks
-
     def stats(threshold, rate, key):
-        act = shielded_aaa_policy(
-            task_act=lambda obs: task_net.mode(task.params.policy, obs),
-            adversary_act=lambda obs, k: adv_net.sample(adversary.params.policy, obs, k)[0],
-            adversary_critic=lambda obs, a: jnp.min(adv_net.q_values(adversary.params.critic, obs, a), axis=-1),
-            safe_act=lambda obs, k: safety.networks.sample(safety.params.policy, obs, k)[0],
-            threshold=threshold, rate=rate,
-        )
+        act = agents_shielded_policy((task.networks, task.params), (adversary.networks, adversary.params),
+                                     safety.networks, safety.params.policy, threshold, rate)
         result = run_episodes(env, act, key, episodes, params)
         return jnp.sum(result.violation), jnp.mean(result.success), jnp.mean(result.episode_return)
 

@@ -339,17 +339,26 @@ class SACTrainer:
         return SACParams(policy=runner.training_state.policy_params, critic=runner.training_state.critic_params)
 
     def evaluate(self, params: SACParams, key: jax.Array) -> dict:
-        """Deterministic-policy episodes: success rate, violation rate, mean return (scalars)."""
+        """eval_episodes episodes of the deterministic policy (tanh(mean)) — success rate, violation
+        rate, mean return and length — and as many of the sampled policy (keys "sampled_…"), scalars.
+
+        Both matter: π_task is used deterministically, while π_adv acts (in TAS-RL's behaviour rollouts
+        and the AAA perturbation) by sampling, and a high-entropy policy can differ a lot from its mean.
+        """
         act = make_inference_fn(self.networks)
-        stats = run_episodes(
-            self.env, lambda obs, _key: act(params, obs, None), key, self.config.eval_episodes, self.env_params
-        )
-        return {
-            "success_rate": jnp.mean(stats.success.astype(jnp.float32)),
-            "violation_rate": jnp.mean(stats.violation.astype(jnp.float32)),
-            "return": jnp.mean(stats.episode_return),
-            "length": jnp.mean(stats.length.astype(jnp.float32)),
-        }
+        deterministic_key, sampled_key = jax.random.split(key)
+        n = self.config.eval_episodes
+        result = {}
+        for prefix, policy_fn, episode_key in (
+            ("", lambda obs, _key: act(params, obs, None), deterministic_key),
+            ("sampled_", lambda obs, action_key: act(params, obs, action_key), sampled_key),
+        ):
+            stats = run_episodes(self.env, policy_fn, episode_key, n, self.env_params)
+            result[f"{prefix}success_rate"] = jnp.mean(stats.success.astype(jnp.float32))
+            result[f"{prefix}violation_rate"] = jnp.mean(stats.violation.astype(jnp.float32))
+            result[f"{prefix}return"] = jnp.mean(stats.episode_return)
+            result[f"{prefix}length"] = jnp.mean(stats.length.astype(jnp.float32))
+        return result
 
 
 def _all_finite(tree) -> jax.Array:
@@ -603,14 +612,16 @@ def run_sac(
                 "iteration": iteration,
                 "env_steps": int(runner.env_steps[0]),
                 "episodes_per_seed": sac_config.eval_episodes,
-                "policy": "deterministic",
+                "policy": "deterministic (keys without prefix) and sampled (sampled_*)",
                 **evaluation,
             },
         )
         log(
-            f"[{label}] done: iteration {iteration}, {int(runner.env_steps[0]):,} env steps per seed, "
-            f"success {_fmt_list(evaluation['success_rate'])}, violation {_fmt_list(evaluation['violation_rate'])} "
-            f"({sac_config.eval_episodes} deterministic episodes per seed), wall {wall:.1f} s"
+            f"[{label}] done: iteration {iteration}, {int(runner.env_steps[0]):,} env steps per seed; "
+            f"{sac_config.eval_episodes} episodes per seed, deterministic: success "
+            f"{_fmt_list(evaluation['success_rate'])}, violation {_fmt_list(evaluation['violation_rate'])}; "
+            f"sampled: success {_fmt_list(evaluation['sampled_success_rate'])}, violation "
+            f"{_fmt_list(evaluation['sampled_violation_rate'])}; wall {wall:.1f} s"
         )
     return SACResult(
         run_dir=run_dir,
@@ -643,7 +654,7 @@ def _metric_rows(metrics, iteration, env_steps, steps_per_second, evaluation, nu
         for name in LOSS_KEYS:
             row[name] = float(np.mean(metrics[name][seed]))
         row["steps_per_second"] = steps_per_second
-        for name in ("success_rate", "violation_rate", "return"):
+        for name in ("success_rate", "violation_rate", "return", "sampled_success_rate", "sampled_violation_rate"):
             row[f"eval_{name}"] = float(evaluation[name][seed]) if evaluation else math.nan
         rows.append(row)
     return rows

@@ -31,7 +31,7 @@ import envs_mjx
 from tasrl_jax import checkpoint as ckpt
 from tasrl_jax.evaluate import run_episodes
 from tasrl_jax.replay import ReplayBuffer, replay_add_masked, replay_init, replay_sample
-from tasrl_jax.shield import shielded_aaa_policy
+from tasrl_jax.shield import agents_shielded_policy
 from tasrl_jax.tasrl.losses import SafetyTransition, critic_loss, critic_target, policy_loss, vae_loss
 from tasrl_jax.tasrl.networks import SafetyNetworks, SafetyParams, make_safety_networks
 
@@ -255,13 +255,8 @@ class SafetyTrainer:
         )
 
         def shielded(rate):
-            return shielded_aaa_policy(
-                task_act=lambda obs: self.task_networks.mode(frozen.task.policy, obs),
-                adversary_act=lambda obs, k: adv.sample(frozen.adversary.policy, obs, k)[0],
-                adversary_critic=lambda obs, a: jnp.min(adv.q_values(frozen.adversary.critic, obs, a), axis=-1),
-                safe_act=lambda obs, k: nets.sample(policy_params, obs, k)[0],
-                threshold=threshold, rate=rate,
-            )
+            return agents_shielded_policy((self.task_networks, frozen.task), (adv, frozen.adversary),
+                                          nets, policy_params, threshold, rate)
 
         clean = run_episodes(self.env, shielded(0.0), clean_key, episodes, self.env_params)
         attacked = run_episodes(self.env, shielded(1.0), aaa_key, episodes, self.env_params)
