@@ -57,3 +57,25 @@ adversary:           # π_adv, Q_adv: SAC on the cost C (1 on a violation)
   checkpoint_every: 150
   eval_every: 0              # see task
   eval_episodes: 100
+
+safety:              # π_safe, Q_est, VAE: TAS-RL's Algorithm 1 (Table 3)
+  hidden_sizes: [256, 256]   # Table 3
+  activation: relu
+  lr: 3.0e-4                 # Table 3
+  beta: 0.7                  # Table 3
+  eta: 0.5                   # Table 3
+  vae_hidden_sizes: [256, 256]  # not in Table 3; the public code's VAE is small
+  vae_lr: 1.0e-3
+  vae_beta_kl: 0.0           # SPEC §3: 0 reproduces the public code (a deterministic auto-encoder)
+  critic_lr: 3.0e-4
+  lookahead: 2               # m, SPEC §3
+  fork_every: 1              # fork at every behaviour step, as the paper
+  # Changed from batch 64 and 2 updates per behaviour episode (public code): one iteration forks
+  # num_envs x 100 states and writes up to ~1.3 M transitions, so 64 updates of 256 per iteration.
+  batch_size: 256
+  updates_per_iteration: 64
+  buffer_capacity: 1000000
+  num_iterations: 20         # π_safe was safe (safety ratio 1.00) from iteration 3-17 in our nav1 runs
+  log_every: 1
+  eval_every: 1              # evaluation keeps the best model (shielded violations at AAA 0 % + 100 %)
+  eval_episodes: 100

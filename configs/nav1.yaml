@@ -49,7 +49,12 @@ adversary:           # π_adv, Q_adv: SAC on the cost C (1 on a violation)
   activation: relu
   normalize_observations: false  # as the task
   lr: 3.0e-4                 # SPEC §8
-  alpha_lr: 3.0e-4
+  # Changed from 3e-4 (the usual SAC value, for ~1e6 updates): in ~1000-2000 updates α must get from
+  # 0.1 to its equilibrium, and Adam moves log α by at most alpha_lr a step. At 3e-4 α stayed near 0.1,
+  # the entropy bonus (~0.1 x 1.2 a step over ~60 discounted steps) outweighed the single C = 1, and one
+  # nav2 seed ended near-uniform: 99 % violations deterministic but 32 % sampled. At 1e-3 both nav2
+  # seeds reach 100 % either way (docs/results.md).
+  alpha_lr: 1.0e-3
   initial_alpha: 0.1         # changed from 1.0: C is at most 1 per episode; α = 1 would swamp it
   batch_size: 256            # changed from 64: see task
   updates_per_iteration: 2   # the 512-wide critics cost ~4x the task's per update on the CPU
@@ -61,4 +66,29 @@ adversary:           # π_adv, Q_adv: SAC on the cost C (1 on a violation)
   log_every: 50
   checkpoint_every: 200
   eval_every: 200
+  eval_episodes: 100
+
+safety:              # π_safe, Q_est, VAE: TAS-RL's Algorithm 1 (Table 3)
+  hidden_sizes: [512, 512]   # Table 3
+  activation: relu
+  # Changed: Table 3 says 3e-6 and the public config 3e-5, both tuned for ~1e4 single-env updates;
+  # with 20 iterations x 64 updates (1280 updates) neither moves π_safe measurably, and 3e-4 is the
+  # value our measured runs (docs/results.md) used.
+  lr: 3.0e-4
+  beta: 0.7                  # Table 3 (the public config has 0.8)
+  eta: 0.5                   # Table 3
+  vae_hidden_sizes: [256, 256]  # not in Table 3; the public code's VAE is small
+  vae_lr: 1.0e-3
+  vae_beta_kl: 0.0           # SPEC §3: 0 reproduces the public code (a deterministic auto-encoder)
+  critic_lr: 3.0e-4
+  lookahead: 2               # m, SPEC §3
+  fork_every: 1              # fork at every behaviour step, as the paper
+  # Changed from batch 64 and 2 updates per behaviour episode (public code): one iteration forks
+  # num_envs x 100 states and writes up to ~1.3 M transitions, so 64 updates of 256 per iteration.
+  batch_size: 256
+  updates_per_iteration: 64
+  buffer_capacity: 1000000
+  num_iterations: 20         # π_safe was safe (safety ratio 1.00) from iteration 3-17 in our nav1 runs
+  log_every: 1
+  eval_every: 1              # evaluation keeps the best model (shielded violations at AAA 0 % + 100 %)
   eval_episodes: 100
