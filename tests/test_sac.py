@@ -1,6 +1,7 @@
 """SAC: the policy distribution, the losses on probe problems with known answers, target-network and
 temperature updates, and the bootstrap rule (time limits bootstrap, terminations do not)."""
 
+import dataclasses
 import math
 
 import jax
@@ -234,9 +235,15 @@ def test_time_limit_truncation_bootstraps():
 
 
 def test_seeds_are_different_runs():
-    trainer = _trainer(OneStep(terminal=True), num_iterations=2)
-    keys = jax.random.split(KEY, 3)
-    runners = jax.jit(jax.vmap(trainer.init))(keys)
-    flat = jax.vmap(lambda tree: jax.flatten_util.ravel_pytree(tree)[0])(runners.training_state.policy_params)
+    from tasrl_jax.sac.train import seed_keys
+
+    config = Config(env="nav1", num_envs=8, num_seeds=3, task=SACConfig(hidden_sizes=(8,), buffer_capacity=64))
+    keys, eval_root = seed_keys(config)
+    assert len({tuple(np.asarray(k)) for k in keys} | {tuple(np.asarray(eval_root))}) == 4
+    networks = make_sac_networks(config.task, 2, 2, [-1, -1], [1, 1])
+    params = jax.jit(jax.vmap(networks.init))(keys)
+    flat = jax.vmap(lambda tree: jax.flatten_util.ravel_pytree(tree)[0])(params)
     assert not np.allclose(flat[0], flat[1]) and not np.allclose(flat[1], flat[2])
-    assert len({tuple(np.asarray(k)) for k in runners.key}) == 3
+    # A different root seed gives different keys again.
+    other, _ = seed_keys(dataclasses.replace(config, seed=1))
+    assert not np.array_equal(other, keys)

@@ -17,7 +17,6 @@ from tasrl_jax.config import load_config
 from tasrl_jax.evaluate import run_episodes
 from tasrl_jax.progress import read_metrics
 from tasrl_jax.sac import NonFiniteError, ResumeError, run_sac
-from tasrl_jax.sac.train import Runner
 
 # CI-sized nav1 task run, seed 0: configs/nav1.yaml with 64 envs, 64-wide networks, batches of 128
 # and 1500 iterations (97k env steps, 6000 updates; ~30 s on 2 cores). The resume test reuses its
