@@ -11,7 +11,6 @@ Line: a point on a line (obs x, start 0), x' = x + a; reward −|x − 3| before
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 

@@ -22,8 +22,8 @@ from mujoco import mjx
 import envs_mjx
 from envs_mjx.base import EnvState
 from envs_mjx.maze import (
-    GOAL, GOAL_THRESHOLD, MAX_ACTION, START_BOX, SUBSTEPS, TIMESTEP, TOOL_MASS, TOOL_RADIUS, WALLS,
-    MazeParams, distance_to_goal, in_contact, make_maze, wall_distance,
+    GOAL, MAX_ACTION, START_BOX, SUBSTEPS, TIMESTEP, TOOL_MASS, TOOL_RADIUS, WALLS,
+    MazeParams, distance_to_goal, in_contact, make_maze,
 )
 from envs_mjx.maze_reference import Reference, reference_xml
 
