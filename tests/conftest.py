@@ -14,3 +14,24 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if "slow" in item.keywords:
             item.add_marker(skip_slow)
+
+
+# CI-sized budgets of a whole nav1 pipeline (seed 0); the run is shared by the tests that need one.
+TINY = [
+    "--num-envs", "32", "--seed", "0",
+    "--set", "task.num_iterations=50", "--set", "task.log_every=25", "--set", "task.checkpoint_every=0",
+    "--set", "task.eval_every=0", "--set", "adversary.num_iterations=50", "--set", "adversary.log_every=25",
+    "--set", "adversary.checkpoint_every=0", "--set", "adversary.eval_every=0",
+    "--set", "safety.num_iterations=2", "--set", "safety.hidden_sizes=[64,64]",
+    "--set", "safety.updates_per_iteration=8", "--set", "safety.eval_episodes=50",
+]
+
+
+@pytest.fixture(scope="session")
+def tiny_nav1_run(tmp_path_factory):
+    """runs/nav1 of a tiny `train.py --stage all` (seed 0): task/, adversary/, threshold.json, safety/."""
+    import train
+
+    out = tmp_path_factory.mktemp("runs") / "nav1"
+    assert train.main(["--env", "nav1", "--out", str(out), *TINY]) == 0
+    return out

@@ -9,23 +9,12 @@ import numpy as np
 import pytest
 
 import train
+from conftest import TINY
 from tasrl_jax import load_shield
 
-TINY = [
-    "--num-envs", "32", "--seed", "0",
-    "--set", "task.num_iterations=50", "--set", "task.log_every=25", "--set", "task.checkpoint_every=0",
-    "--set", "task.eval_every=0", "--set", "adversary.num_iterations=50", "--set", "adversary.log_every=25",
-    "--set", "adversary.checkpoint_every=0", "--set", "adversary.eval_every=0",
-    "--set", "safety.num_iterations=2", "--set", "safety.hidden_sizes=[64,64]",
-    "--set", "safety.updates_per_iteration=8", "--set", "safety.eval_episodes=50",
-]
-
-
 @pytest.fixture(scope="module")
-def run_dir(tmp_path_factory):
-    out = tmp_path_factory.mktemp("runs") / "nav1"
-    assert train.main(["--env", "nav1", "--out", str(out), *TINY]) == 0
-    return out
+def run_dir(tiny_nav1_run):
+    return tiny_nav1_run
 
 
 def test_every_stage_leaves_its_files(run_dir):

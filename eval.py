@@ -1,0 +1,112 @@
+#!/usr/bin/env python
+"""Evaluate trained runs: the paper's robustness study as vmapped sweeps (SPEC §6).
+
+    python eval.py --env nav1 --sweep perturbation          # Tables 6–8: random / AAA × rates
+    python eval.py --sweep dynamics                          # Table 5 × perturbations (nav1, nav2)
+    python eval.py --env nav1 --sweep threshold              # violations and return against T_shield
+    python eval.py --env nav1 --render 4                     # pictures and GIFs of episodes
+
+Every algorithm with a trained run under RUNS/<env>/ is evaluated (TAS-RL = the shield around π_task,
+SAC = π_task alone, and each baseline); `--algos` picks some. Outputs: OUT/<env>/<sweep>.{json,csv,md,png}.
+Each algorithm's whole sweep is one compiled computation (tasrl_jax/sweeps.py); the same --seed gives
+the same tables.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def build_parser() -> argparse.ArgumentParser:
+    import envs_mjx
+    from tasrl_jax.perturb import MODES
+    from tasrl_jax.sweeps import DEFAULT_FACTORS, DEFAULT_RATES, PLACES, SWEEPS
+
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--env", nargs="+", choices=envs_mjx.ENV_NAMES,
+                        help="env(s) to evaluate (default: nav1 nav2 for --sweep dynamics; required otherwise)")
+    parser.add_argument("--sweep", choices=SWEEPS, help="which study to run")
+    parser.add_argument("--runs", default="runs", help="folder holding <env>/<stage-or-algo>/ runs (default runs/)")
+    parser.add_argument("--out", default="results", help="results folder (default results/)")
+    parser.add_argument("--episodes", type=int, default=100, help="episodes per grid point (default 100)")
+    parser.add_argument("--seed", type=int, default=0, help="evaluation seed (recorded in the results)")
+    parser.add_argument("--algos", nargs="+", default=None, help="algorithms (default: every trained one)")
+    parser.add_argument("--modes", nargs="+", default=["random", "aaa"], metavar="MODE",
+                        help=f"perturbations, of {', '.join(MODES)} (default random aaa)")
+    parser.add_argument("--rates", nargs="+", type=float, default=list(DEFAULT_RATES),
+                        help="perturbation rates in [0, 1] (default 0 .25 .5 .75 1)")
+    parser.add_argument("--factors", nargs="+", type=float, default=None,
+                        help=f"dynamics factors (default {' '.join(f'{f:g}' for f in DEFAULT_FACTORS)})")
+    parser.add_argument("--thresholds", nargs="+", type=float, default=None,
+                        help="T_shield values for --sweep threshold (default: the Q_adv range in threshold.json)")
+    parser.add_argument("--perturb-at", default="policy", choices=PLACES + ("both",),
+                        help="before the shield (policy, the paper's setting) or after it (actuator)")
+    parser.add_argument("--render", type=int, default=0, metavar="N",
+                        help="also draw N episodes of π_task alone and shielded, unperturbed and perturbed")
+    parser.add_argument("--render-mode", default="aaa", choices=MODES, help="perturbation in the pictures")
+    parser.add_argument("--render-rate", type=float, default=0.5, help="its rate (default 0.5)")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.sweep is None and not args.render:
+        parser.error("nothing to do: give --sweep perturbation|dynamics|threshold and/or --render N")
+    envs = args.env or (["nav1", "nav2"] if args.sweep == "dynamics" else None)
+    if envs is None:
+        parser.error("give --env (one or more of nav1 nav2 maze)")
+    if args.episodes < 1:
+        parser.error(f"--episodes must be >= 1, got {args.episodes}")
+
+    from tasrl_jax.checkpoint import CheckpointError
+    from tasrl_jax.reports import write_behaviour_pictures, write_results
+    from tasrl_jax.sweeps import run_sweep
+
+    places = ("policy", "actuator") if args.perturb_at == "both" else (args.perturb_at,)
+    try:
+        for env_name in envs:
+            if args.sweep:
+                result = run_sweep(args.sweep, env_name, args.runs, args.algos, args.modes, args.rates,
+                                   args.factors, args.thresholds, places, args.episodes, args.seed)
+                paths = write_results(result, args.out)
+                print(f"[{env_name}/{args.sweep}] wrote " + ", ".join(str(p) for p in paths.values()))
+                print(paths["md"].read_text())
+            if args.render:
+                written = write_behaviour_pictures(*_render_cases(env_name, args))
+                print(f"[{env_name}/render] wrote " + ", ".join(str(p) for p in written))
+    except (FileNotFoundError, ValueError, CheckpointError) as error:
+        print(f"eval.py: error: {error}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _render_cases(env_name: str, args):
+    """(env, cases, out) for the pictures: π_task alone and shielded, without and with perturbation."""
+    from pathlib import Path
+
+    import envs_mjx
+    from tasrl_jax.agents import load_agent
+    from tasrl_jax.policy import load_policy
+    from tasrl_jax.sweeps import record_episodes
+
+    if not 0.0 <= args.render_rate <= 1.0:
+        raise ValueError(f"--render-rate {args.render_rate} is outside [0, 1]")
+    env = envs_mjx.make(env_name)
+    env_dir = Path(args.runs) / env_name
+    adversary = load_policy(env_dir / "adversary") if (env_dir / "adversary").is_dir() else None
+    if adversary is None:
+        raise FileNotFoundError(f"no {env_dir / 'adversary'}: train the pipeline first")
+    cases = []
+    for name, label in (("sac", "pi_task alone"), ("tasrl", "shielded pi_task")):
+        agent = load_agent(env_dir, name)
+        for mode, rate in (("random", 0.0), (args.render_mode, args.render_rate)):
+            title = f"{label}, {mode} {rate:.0%}" if rate else f"{label}, unperturbed"
+            place = "policy" if args.perturb_at == "both" else args.perturb_at
+            cases.append((title, record_episodes(env, agent, adversary, mode, rate, place, args.render, args.seed)))
+    return env, cases, args.out
+
+
+if __name__ == "__main__":
+    sys.exit(main())

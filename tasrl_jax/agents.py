@@ -1,0 +1,127 @@
+"""Trained algorithms as evaluation agents: what eval.py's sweeps run, for TAS-RL and every baseline.
+
+    agent = load_agent("runs/nav1", "tasrl")         # also "sac" (π_task alone) and each baseline
+    proposed = agent.propose(agent.params, obs, key)             # the algorithm's own action (B, A)
+    action, used = agent.correct(agent.params, obs, proposed, key)   # its shield / recovery, if any
+
+The split is what the robustness study needs: a perturbation acts on the *proposed* action (before
+any shield, the paper's setting) or on the *corrected* one (at the actuator, where no shield can see
+it). Algorithms without a correction layer (SAC, RP, LR, RSPO, RCPO, SQRL) have `correct=None`.
+Both functions are pure in `params`, so a sweep jits and vmaps them.
+
+A baseline registers its loader in `AGENT_LOADERS` (name -> loader(env_run_dir, seed_index) -> Agent);
+`runs/<env>/<algo>/` is where its run lives.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any, Callable
+
+import jax.numpy as jnp
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Agent:
+    """propose(params, obs, key) -> action; correct(params, obs, action, key) -> (action, used) | None.
+
+    `params` is one pytree holding everything both functions need (so a sweep passes it once);
+    `info` records where the agent came from (run folders, threshold) for the results files.
+    """
+
+    name: str
+    propose: Callable
+    correct: Callable | None
+    params: Any
+    env_name: str
+    info: dict = dataclasses.field(default_factory=dict)
+
+
+def _load_sac_agent(env_dir: Path, seed_index: int = 0) -> Agent:
+    """Plain π_task (deterministic), the paper's "SAC" row."""
+    from tasrl_jax.policy import load_policy
+
+    task = _require(env_dir / "task", load_policy, seed_index)
+    networks = task.networks
+    return Agent(
+        name="sac",
+        propose=lambda params, obs, key: networks.mode(params["task"].policy, obs),
+        correct=None,
+        params={"task": task.params},
+        env_name=task.env_name,
+        info={"task": str(task.path)},
+    )
+
+
+def _load_tasrl_agent(env_dir: Path, seed_index: int = 0, threshold: float | None = None) -> Agent:
+    """π_task (deterministic) wrapped in the TAS-RL shield (Algorithm 2; π_safe samples)."""
+    from tasrl_jax.policy import load_policy
+    from tasrl_jax.shield import load_shield
+
+    task = _require(env_dir / "task", load_policy, seed_index)
+    for needed in ("adversary", "safety"):
+        if not (env_dir / needed).is_dir():
+            raise FileNotFoundError(f"tasrl needs {env_dir / needed}: run `python train.py --env {task.env_name}`")
+    shield = load_shield(env_dir, threshold=threshold)
+    task_networks = task.networks
+
+    def correct(params, obs, action, key):
+        return shield.act_fn(params["shield"], obs, action, key, params["threshold"])
+
+    return Agent(
+        name="tasrl",
+        propose=lambda params, obs, key: task_networks.mode(params["task"].policy, obs),
+        correct=correct,
+        params={"task": task.params, "shield": shield.params, "threshold": jnp.float32(shield.threshold)},
+        env_name=task.env_name,
+        info={"task": str(task.path), "threshold": shield.threshold, "threshold_source": shield.threshold_source},
+    )
+
+
+def _require(path: Path, loader: Callable, seed_index: int):
+    if not path.is_dir():
+        raise FileNotFoundError(f"no run folder {path}")
+    return loader(path, seed_index=seed_index)
+
+
+# name -> loader(env_dir, seed_index) -> Agent. Baselines add theirs (tasrl_jax.baselines registers).
+AGENT_LOADERS: dict[str, Callable[..., Agent]] = {"tasrl": _load_tasrl_agent, "sac": _load_sac_agent}
+# Where each agent's own run lives under runs/<env>/ (for "which algorithms exist" listings).
+AGENT_RUN_DIRS: dict[str, tuple[str, ...]] = {"tasrl": ("task", "adversary", "safety"), "sac": ("task",)}
+
+
+def _register_baselines() -> None:
+    try:
+        import tasrl_jax.baselines  # noqa: F401  (registers its loaders on import)
+    except ImportError:
+        pass
+
+
+def known_agents() -> tuple[str, ...]:
+    _register_baselines()
+    return tuple(AGENT_LOADERS)
+
+
+def available_agents(env_dir) -> tuple[str, ...]:
+    """The algorithms whose trained runs exist under `env_dir` (runs/<env>/)."""
+    env_dir = Path(env_dir)
+    _register_baselines()
+    found = []
+    for name in AGENT_LOADERS:
+        dirs = AGENT_RUN_DIRS.get(name, (name,))
+        if all((env_dir / d).is_dir() for d in dirs):
+            found.append(name)
+    return tuple(found)
+
+
+def load_agent(env_dir, name: str, seed_index: int = 0, **options) -> Agent:
+    """The agent `name` trained under `env_dir`; ValueError for an unknown name, FileNotFoundError
+    (naming the folder and what exists) for a missing run."""
+    _register_baselines()
+    if name not in AGENT_LOADERS:
+        raise ValueError(f"unknown algorithm {name!r}; known: {', '.join(AGENT_LOADERS)}")
+    env_dir = Path(env_dir)
+    if not env_dir.is_dir():
+        raise FileNotFoundError(f"no runs folder {env_dir}")
+    return AGENT_LOADERS[name](env_dir, seed_index, **options)
