@@ -226,8 +226,11 @@ class Maze(Env):
         self.goal_radius = float(GOAL_THRESHOLD * np.sqrt(2.0))
         self.start_box = START_BOX  # an attribute so tests can try the redraw on a box that hits walls
         self.mj_model = mujoco.MjModel.from_xml_string(mjx_xml(self.substeps, iterations, ls_iterations, tool_spheres))
-        self.mjx_model = mjx.put_model(self.mj_model)
-        self._mjx_data = mjx.make_data(self.mjx_model)
+        # This process's first device: MJX's default, jax.devices()[0], belongs to process 0 when
+        # several processes run together (tasrl_jax.distributed); the same device with one process.
+        device = jax.local_devices()[0]
+        self.mjx_model = mjx.put_model(self.mj_model, device=device)
+        self._mjx_data = mjx.make_data(self.mjx_model, device=device)
 
     def default_params(self) -> MazeParams:
         return MazeParams(damping=jnp.float32(DAMPING))

@@ -17,6 +17,10 @@ Atomicity: a checkpoint is written into a hidden temporary folder, then moved in
 `os.rename` (atomic on POSIX within a file system). A run killed at any moment of a save therefore
 leaves either the previous checkpoints only or the new one complete; `latest_step` only lists folders
 whose meta.json exists. Older checkpoints are deleted only after the new one is in place.
+
+Several devices / processes (tasrl_jax.distributed): what is saved is a whole host copy (arrays split
+over devices are gathered first), written by process 0 only, so a checkpoint does not depend on the
+device count; restored arrays land on one local device and the caller places them on its mesh.
 """
 
 from __future__ import annotations
@@ -30,6 +34,8 @@ from typing import Any, Mapping
 
 import jax
 import numpy as np
+
+from tasrl_jax import distributed
 
 CHECKPOINTS = "checkpoints"
 CONFIG_FILE = "config.json"
@@ -45,12 +51,20 @@ class CheckpointError(RuntimeError):
 def _checkpointer():
     import orbax.checkpoint as ocp
 
-    return ocp.StandardCheckpointer()
+    if jax.process_count() == 1:
+        return ocp.StandardCheckpointer()
+    # Several processes: each process reads, and process 0 alone writes, without orbax's barriers.
+    me = jax.process_index()
+    options = ocp.options.MultiprocessingOptions(primary_host=me, active_processes={me})
+    return ocp.StandardCheckpointer(multiprocessing_options=options)
 
 
 # --- JSON --------------------------------------------------------------------------------------
 def write_json_atomic(path: str | Path, data: Any) -> None:
-    """Write `data` as JSON to `path` via a temporary file and os.replace (never a half-written file)."""
+    """Write `data` as JSON to `path` via a temporary file and os.replace (never a half-written file).
+    Only process 0 writes (the others return at once)."""
+    if not distributed.is_primary():
+        return
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
@@ -132,6 +146,10 @@ def save_checkpoint(
     """
     if not items:
         raise ValueError("save_checkpoint needs at least one item")
+    # Every process takes part in gathering arrays split over processes; process 0 alone writes.
+    host_items = {name: distributed.fetch(tree) for name, tree in items.items()}
+    if not distributed.is_primary():
+        return checkpoint_dir(run_dir, step)
     root = Path(run_dir) / CHECKPOINTS
     root.mkdir(parents=True, exist_ok=True)
     _remove_stale(root)
@@ -141,7 +159,7 @@ def save_checkpoint(
     for name, tree in items.items():
         if not name or name.startswith(".") or "/" in name or name in (CONFIG_FILE, META_FILE):
             raise ValueError(f"bad checkpoint item name {name!r}")
-        _save_item(tmp / name, jax.device_get(tree))
+        _save_item(tmp / name, host_items[name])
     if config is not None:
         write_json_atomic(tmp / CONFIG_FILE, dict(config))
     # meta.json last: a folder without it is never listed as a checkpoint.
@@ -217,7 +235,9 @@ def restore_checkpoint(
         path = folder / name
         if not path.is_dir():
             raise CheckpointError(f"checkpoint {folder} has no item {name!r}")
-        abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), _dtype(x)), target)
+        # Several processes: onto this process's first device (orbax's default may be another's).
+        local = jax.sharding.SingleDeviceSharding(jax.local_devices()[0]) if jax.process_count() > 1 else None
+        abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), _dtype(x), sharding=local), target)
         try:
             restored[name] = _checkpointer().restore(path.resolve(), abstract)
         except Exception as error:  # orbax raises many types for a corrupt or mismatched tree

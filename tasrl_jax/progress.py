@@ -19,12 +19,19 @@ import os
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
+def _is_primary() -> bool:
+    from tasrl_jax.distributed import is_primary
+
+    return is_primary()
+
+
 CSV_FILE = "metrics.csv"
 JSONL_FILE = "metrics.jsonl"
 
 
 class MetricsWriter:
-    """Appends metric rows to run_dir/metrics.csv and run_dir/metrics.jsonl."""
+    """Appends metric rows to run_dir/metrics.csv and run_dir/metrics.jsonl (process 0 only, when
+    several processes train together; the others' writers do nothing)."""
 
     def __init__(self, run_dir: str | Path, resume_from: int | None = None, step_key: str = "iteration"):
         self.run_dir = Path(run_dir)
@@ -33,6 +40,9 @@ class MetricsWriter:
         self.jsonl_path = self.run_dir / JSONL_FILE
         self.step_key = step_key
         self.columns: list[str] | None = None
+        self.active = _is_primary()
+        if not self.active:
+            return
         if resume_from is None:
             for path in (self.csv_path, self.jsonl_path):
                 if path.exists():
@@ -62,7 +72,7 @@ class MetricsWriter:
 
     def write(self, rows: Iterable[Mapping[str, Any]]) -> None:
         rows = [dict(row) for row in rows]
-        if not rows:
+        if not rows or not self.active:
             return
         if self.columns is None:
             self.columns = list(rows[0])

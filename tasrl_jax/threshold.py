@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs_mjx
+from tasrl_jax import distributed
 from tasrl_jax.checkpoint import write_json_atomic
 from tasrl_jax.shield import THRESHOLD_FILE, agents_shielded_policy
 
@@ -100,14 +101,16 @@ def pre_violation_mask(cost: np.ndarray, valid: np.ndarray, steps: int = PRE_VIO
     return (violating_step >= 0) & (t <= violating_step) & (t > violating_step - steps) & valid
 
 
-def collect(env, params, task, adversary, key, episodes: int, beta: float, eta: float):
+def collect(env, params, task, adversary, key, episodes: int, beta: float, eta: float, mesh=None):
     """Play `episodes` episodes, the first half with the behaviour mixture (β, η), the rest with π_adv;
-    returns (Q_adv (T, N), cost (T, N), valid (T, N))."""
+    returns (Q_adv (T, N), cost (T, N), valid (T, N)). With a mesh (tasrl_jax.distributed) the episodes
+    are split over its devices, padded to a multiple of the device count (padding dropped)."""
     from tasrl_jax.tasrl.train import mix_actions
 
     task_net, adv_net = task.networks, adversary.networks
+    total = distributed.padded_size(episodes, mesh)
 
-    mixed = jnp.arange(episodes) < episodes // 2
+    mixed = jnp.arange(total) < episodes // 2
     beta = jnp.where(mixed, beta, 0.0)
     eta = jnp.where(mixed, eta, 1.0)
 
@@ -125,28 +128,30 @@ def collect(env, params, task, adversary, key, episodes: int, beta: float, eta: 
     @jax.jit
     def run(key):
         reset_key, roll_key = jax.random.split(key)
-        _, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(reset_key, episodes), params)
+        _, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(reset_key, total), params)
+        state = distributed.constrain(state, mesh)
         _, tr = envs_mjx.rollout(env, policy, roll_key, state, params, env.horizon)
         q = jnp.min(adv_net.q_values(adversary.params.critic, tr.obs, tr.action), axis=-1)
-        return q, tr.cost, tr.valid
+        return q[:, :episodes], tr.cost[:, :episodes], tr.valid[:, :episodes]
 
-    return jax.device_get(run(key))
+    return distributed.fetch(run(distributed.replicate(key, mesh)))
 
 
-def sensitivity(env, params, task, adversary, safety, key, thresholds, episodes: int):
+def sensitivity(env, params, task, adversary, safety, key, thresholds, episodes: int, mesh=None):
     """Violations, success and mean return of the shielded deterministic π_task for each threshold,
-    under 0 % and 100 % AAA: one vmapped computation over thresholds × rates."""
+    under 0 % and 100 % AAA: one vmapped computation over thresholds × rates (the episodes of each
+    split over the devices of `mesh`, if given)."""
     from tasrl_jax.evaluate import run_episodes
 
     def stats(threshold, rate, key):
         act = agents_shielded_policy((task.networks, task.params), (adversary.networks, adversary.params),
                                      safety.networks, safety.params.policy, threshold, rate)
-        result = run_episodes(env, act, key, episodes, params)
+        result = run_episodes(env, act, key, episodes, params, mesh=mesh)
         return jnp.sum(result.violation), jnp.mean(result.success), jnp.mean(result.episode_return)
 
     grid = jax.vmap(jax.vmap(stats, in_axes=(0, None, None)), in_axes=(None, 0, None))
-    violations, success, returns = jax.jit(grid)(jnp.asarray(thresholds, jnp.float32),
-                                                 jnp.array([0.0, 1.0]), key)
+    violations, success, returns = distributed.fetch(jax.jit(grid)(
+        *distributed.replicate((jnp.asarray(thresholds, jnp.float32), jnp.array([0.0, 1.0]), key), mesh)))
     return {
         "thresholds": np.asarray(thresholds).tolist(),
         "rates": [0.0, 1.0],
@@ -196,8 +201,11 @@ def _plot_sensitivity(path, env_name, sweep, chosen):
 
 
 def run_threshold(run_dir, seed: int = 0, episodes: int = 1000, rule: str = "youden", quantile: float = 0.05,
-                  sweep_points: int = 21, log=print) -> dict:
-    """The whole tool for one run folder; writes its outputs there and returns threshold.json's data."""
+                  sweep_points: int = 21, log=print, mesh=None) -> dict:
+    """The whole tool for one run folder; writes its outputs there (process 0) and returns threshold.json's
+    data. mesh: a tasrl_jax.distributed mesh the episodes are split over."""
+    if not distributed.is_primary():
+        log = lambda _line: None
     from tasrl_jax.policy import load_policy
 
     run_dir = Path(run_dir)
@@ -210,7 +218,7 @@ def run_threshold(run_dir, seed: int = 0, episodes: int = 1000, rule: str = "you
     safety_config = adversary.config.safety
     collect_key = jax.random.PRNGKey(seed)
     q, cost, valid = collect(env, params, task, adversary, collect_key, episodes,
-                             safety_config.beta, safety_config.eta)
+                             safety_config.beta, safety_config.eta, mesh=mesh)
     pre_mask = pre_violation_mask(cost, valid)
     violated = (np.asarray(cost) * valid).sum(0) > 0
     safe_mask = valid & ~violated[None, :]
@@ -222,8 +230,9 @@ def run_threshold(run_dir, seed: int = 0, episodes: int = 1000, rule: str = "you
         "paper_threshold": paper,
         "behaviour": f"half the episodes beta={safety_config.beta}, eta={safety_config.eta}; half pi_adv",
     })
-    np.savez(run_dir / "threshold_values.npz", pre_violation=pre, safe=safe)
-    _plot_histogram(run_dir / "threshold_hist.png", env.name, pre, safe, result)
+    if distributed.is_primary():
+        np.savez(run_dir / "threshold_values.npz", pre_violation=pre, safe=safe)
+        _plot_histogram(run_dir / "threshold_hist.png", env.name, pre, safe, result)
     result["q_adv_range"] = [float(np.min(q[valid])), float(np.max(q[valid]))]
     write_json_atomic(run_dir / THRESHOLD_FILE, result)
     log(f"[{env.name}/threshold] T_shield = {result['threshold']:.4f} (paper {paper}); "
@@ -232,13 +241,16 @@ def run_threshold(run_dir, seed: int = 0, episodes: int = 1000, rule: str = "you
     if result["warning"]:
         log(f"[{env.name}/threshold] warning: {result['warning']}")
     if (run_dir / "safety" / "eval.json").exists():
-        result = run_sensitivity(run_dir, seed=seed, sweep_points=sweep_points, log=log)
+        result = run_sensitivity(run_dir, seed=seed, sweep_points=sweep_points, log=log, mesh=mesh)
     return result
 
 
-def run_sensitivity(run_dir, seed: int = 0, sweep_points: int = 21, episodes: int = 100, log=print) -> dict:
+def run_sensitivity(run_dir, seed: int = 0, sweep_points: int = 21, episodes: int = 100, log=print,
+                    mesh=None) -> dict:
     """Violations and return of the shielded π_task against T_shield (needs safety/ and threshold.json);
     adds the values at the chosen T_shield to threshold.json and returns it."""
+    if not distributed.is_primary():
+        log = lambda _line: None
     from tasrl_jax.policy import load_policy
     from tasrl_jax.shield import read_threshold
     from tasrl_jax.tasrl.train import load_safety
@@ -251,9 +263,10 @@ def run_sensitivity(run_dir, seed: int = 0, sweep_points: int = 21, episodes: in
     low, high = result.get("q_adv_range", [0.0, max(1.0, result["threshold"])])
     grid = np.unique(np.concatenate([np.linspace(low, high, sweep_points), [result["threshold"]]]))
     sweep = sensitivity(env, env.default_params(), task, adversary, safety,
-                        jax.random.fold_in(jax.random.PRNGKey(seed), 1), grid, episodes)
+                        jax.random.fold_in(jax.random.PRNGKey(seed), 1), grid, episodes, mesh=mesh)
     write_json_atomic(run_dir / "threshold_sensitivity.json", sweep)
-    _plot_sensitivity(run_dir / "threshold_sensitivity.png", env.name, sweep, result["threshold"])
+    if distributed.is_primary():
+        _plot_sensitivity(run_dir / "threshold_sensitivity.png", env.name, sweep, result["threshold"])
     at = sweep["thresholds"].index(result["threshold"])
     result["shielded_violations_at_threshold"] = {"aaa0": sweep["violations"][0][at],
                                                   "aaa100": sweep["violations"][1][at]}
@@ -273,14 +286,22 @@ def main(argv=None) -> int:
     parser.add_argument("--episodes", type=int, default=1000)
     parser.add_argument("--rule", default="youden", choices=RULES)
     parser.add_argument("--quantile", type=float, default=0.05, help="for --rule quantile")
+    distributed.add_device_arguments(parser)
     args = parser.parse_args(argv)
+    try:
+        mesh = distributed.setup_devices(args)
+    except distributed.DeviceError as error:
+        parser.error(str(error))
     rows = []
     for name in args.env:
         for seed in args.seeds:
             try:
-                rows.append(run_threshold(Path(args.runs) / name, seed, args.episodes, args.rule, args.quantile))
+                rows.append(run_threshold(Path(args.runs) / name, seed, args.episodes, args.rule, args.quantile,
+                                          mesh=mesh))
             except (FileNotFoundError, ValueError) as error:
                 parser.error(str(error))
+    if not distributed.is_primary():
+        return 0
     print("\n| env | seed | T_shield (ours) | paper | safe steps above | pre-violation values |")
     print("|---|---|---|---|---|---|")
     for r in rows:

@@ -29,6 +29,7 @@ from flax import struct
 
 import envs_mjx
 from tasrl_jax import checkpoint as ckpt
+from tasrl_jax import distributed
 from tasrl_jax.evaluate import run_episodes
 from tasrl_jax.replay import ReplayBuffer, replay_add_masked, replay_init, replay_sample
 from tasrl_jax.shield import agents_shielded_policy
@@ -88,6 +89,9 @@ class SafetyTrainer:
     networks: SafetyNetworks
     task_networks: Any
     adversary_networks: Any
+    # A tasrl_jax.distributed mesh: the behaviour envs, the forks and the evaluation episodes are split
+    # over it (learner state and D_safe replicated); None (or one device): no sharding.
+    mesh: Any = None
 
     # --- optimisers ---------------------------------------------------------------------------
     def _optimizer(self, lr):
@@ -120,6 +124,7 @@ class SafetyTrainer:
         env, params = self.env, self.env_params
         reset_key, key = jax.random.split(key)
         _, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(reset_key, self.num_envs), params)
+        state = distributed.constrain(state, self.mesh)  # the behaviour envs, split over the devices
         step = jax.vmap(env.step, in_axes=(0, 0, 0, None))
 
         def one_step(current, step_key):
@@ -133,7 +138,7 @@ class SafetyTrainer:
             _, nxt, reward, cost, terminated, truncated, info = step(
                 jax.random.split(env_key, self.num_envs), current, action, params
             )
-            return nxt, (current, source, cost, info["valid"])
+            return distributed.constrain(nxt, self.mesh), (current, source, cost, info["valid"])
 
         _, (states, sources, costs, valid) = jax.lax.scan(one_step, state, jax.random.split(key, env.horizon))
         return states, sources, costs, valid
@@ -146,7 +151,12 @@ class SafetyTrainer:
         valid when its fork was live (not already done when forked) and the episode had not ended.
         """
         picked = jax.tree.map(lambda x: x[:: self.config.fork_every], states)
+        # Several devices: the behaviour states are split by env, the forks (in step-major order, as on
+        # one device, so the same random numbers) in equal blocks; gather the picked states on every
+        # device (13 bytes per nav env) and let each take its block.
+        picked = distributed.constrain(picked, self.mesh, axis=None)
         forks = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), picked)
+        forks = distributed.constrain(forks, self.mesh)
 
         def safe_policy(obs, policy_key):
             return self.networks.sample(policy_params, obs, policy_key)[0]
@@ -251,15 +261,16 @@ class SafetyTrainer:
         nets, adv = self.networks, self.adversary_networks
 
         alone = run_episodes(
-            self.env, lambda obs, k: nets.sample(policy_params, obs, k)[0], safe_key, episodes, self.env_params
+            self.env, lambda obs, k: nets.sample(policy_params, obs, k)[0], safe_key, episodes, self.env_params,
+            mesh=self.mesh,
         )
 
         def shielded(rate):
             return agents_shielded_policy((self.task_networks, frozen.task), (adv, frozen.adversary),
                                           nets, policy_params, threshold, rate)
 
-        clean = run_episodes(self.env, shielded(0.0), clean_key, episodes, self.env_params)
-        attacked = run_episodes(self.env, shielded(1.0), aaa_key, episodes, self.env_params)
+        clean = run_episodes(self.env, shielded(0.0), clean_key, episodes, self.env_params, mesh=self.mesh)
+        attacked = run_episodes(self.env, shielded(1.0), aaa_key, episodes, self.env_params, mesh=self.mesh)
         return {
             "safety_ratio": 1.0 - jnp.mean(alone.violation),
             "shielded_violations_aaa0": jnp.sum(clean.violation),
@@ -269,8 +280,10 @@ class SafetyTrainer:
         }
 
 
-def make_safety_trainer(config, env=None, env_params=None, task_networks=None, adversary_networks=None):
-    """A SafetyTrainer for a full Config (its `safety` section) and the two SAC agents' networks."""
+def make_safety_trainer(config, env=None, env_params=None, task_networks=None, adversary_networks=None, mesh=None):
+    """A SafetyTrainer for a full Config (its `safety` section) and the two SAC agents' networks;
+    with a mesh of several devices, num_envs must divide evenly over it (DeviceError otherwise)."""
+    distributed.check_divisible(config.num_envs, mesh, "num_envs")
     from tasrl_jax.sac.networks import make_sac_networks
 
     env = env or envs_mjx.make(config.env)
@@ -287,6 +300,7 @@ def make_safety_trainer(config, env=None, env_params=None, task_networks=None, a
         networks=make_safety_networks(config.safety, *sizes, observation_scale=scale),
         task_networks=task_networks,
         adversary_networks=adversary_networks,
+        mesh=mesh if distributed.is_sharded(mesh) else None,
     )
 
 
@@ -341,9 +355,12 @@ def eval_threshold(config, run_dir: Path) -> tuple[float, str]:
     return float(config.safety.eval_threshold), "config safety.eval_threshold"
 
 
-def run_safety(config, run_dir, task_dir, adversary_dir, resume: bool = False, log=print):
+def run_safety(config, run_dir, task_dir, adversary_dir, resume: bool = False, log=print, mesh=None):
     """Train π_safe (Algorithm 1) into run_dir (runs/<env>/safety) against the trained task policy in
-    task_dir and the adversary in adversary_dir; returns the best evaluation (dict)."""
+    task_dir and the adversary in adversary_dir; returns the best evaluation (dict).
+
+    mesh: a tasrl_jax.distributed mesh of several devices: behaviour envs, forks and evaluation
+    episodes are split over it; parameters, optimiser states and D_safe are replicated."""
     from tasrl_jax.config import config_to_dict
     from tasrl_jax.policy import load_policy
     from tasrl_jax.progress import MetricsWriter, progress_line
@@ -351,8 +368,13 @@ def run_safety(config, run_dir, task_dir, adversary_dir, resume: bool = False, l
     run_dir = Path(run_dir)
     cfg = config.safety
     task, adversary = load_policy(task_dir), load_policy(adversary_dir)
-    frozen = jax.device_put(FrozenAgents(task=task.params, adversary=adversary.params))
-    trainer = make_safety_trainer(config)
+    frozen = distributed.replicate(jax.device_put(FrozenAgents(task=task.params, adversary=adversary.params)), mesh)
+    trainer = make_safety_trainer(config, mesh=mesh)
+    # Several devices: every output (runner, metrics, evaluations) is replicated, so the chunk's carry
+    # keeps one placement and nothing recompiles.
+    replicated = {"out_shardings": distributed.replicated_sharding(mesh)} if trainer.mesh is not None else {}
+    if not distributed.is_primary():
+        log = lambda _line: None
     saved_config = {"learner": LEARNER, "stage": "safety", "config": config_to_dict(config),
                     "task_dir": str(task_dir), "adversary_dir": str(adversary_dir)}
     label = f"{config.env}/safety"
@@ -366,19 +388,20 @@ def run_safety(config, run_dir, task_dir, adversary_dir, resume: bool = False, l
         if step is None:
             raise ckpt.CheckpointError(f"nothing to resume: no complete checkpoint in {run_dir / ckpt.CHECKPOINTS}")
         restored = ckpt.restore_checkpoint(run_dir, {"state": abstract, "best": abstract.state.params})
-        runner, best_params = restored["state"], restored["best"]
+        runner, best_params = distributed.replicate((restored["state"], restored["best"]), mesh)
         meta = ckpt.read_meta(run_dir)
         best_eval = meta.get("best_evaluation")
         log(f"[{label}] resumed from iteration {step}")
     else:
         if ckpt.latest_step(run_dir) is not None:
             raise FileExistsError(f"{run_dir} already holds checkpoints; pass --resume or choose another --out")
-        runner, best_params, best_eval = jax.jit(trainer.init)(train_key), None, None
+        init = jax.jit(trainer.init, **replicated)
+        runner, best_params, best_eval = init(distributed.replicate(train_key, mesh)), None, None
     ckpt.save_config(run_dir, saved_config)
-    iteration = int(runner.iteration)
+    iteration = int(distributed.fetch(runner.iteration))
     writer = MetricsWriter(run_dir, resume_from=iteration if resume else None)
-    chunk = jax.jit(trainer.run, static_argnums=2, donate_argnums=0)
-    evaluate = jax.jit(trainer.evaluate, static_argnums=4)
+    chunk = jax.jit(trainer.run, static_argnums=2, donate_argnums=0, **replicated)
+    evaluate = jax.jit(trainer.evaluate, static_argnums=4, **replicated)
     if iteration == 0:
         log(f"[{label}] {config.num_envs} envs, {trainer.forks_per_iteration} forks per iteration, "
             f"{cfg.num_iterations} iterations x {cfg.updates_per_iteration} updates of batch {cfg.batch_size}; "
@@ -388,7 +411,7 @@ def run_safety(config, run_dir, task_dir, adversary_dir, resume: bool = False, l
         n = min(cfg.log_every, cfg.num_iterations - iteration)
         chunk_start = time.perf_counter()
         runner, metrics = chunk(runner, frozen, n)
-        metrics = jax.device_get(metrics)
+        metrics = distributed.fetch(metrics)
         seconds = time.perf_counter() - chunk_start
         for name in LOSS_KEYS:
             bad = ~np.isfinite(metrics[name])
@@ -403,12 +426,12 @@ def run_safety(config, run_dir, task_dir, adversary_dir, resume: bool = False, l
         evaluation = None
         if due_eval:
             params = runner.state.params
-            result = evaluate(params.policy, frozen, jax.random.fold_in(eval_root, iteration), threshold,
-                              cfg.eval_episodes)
-            evaluation = {k: float(v) for k, v in jax.device_get(result).items()}
+            eval_key = distributed.replicate(jax.random.fold_in(eval_root, iteration), mesh)
+            result = evaluate(params.policy, frozen, eval_key, threshold, cfg.eval_episodes)
+            evaluation = {k: float(v) for k, v in distributed.fetch(result).items()}
             if best_eval is None or _rank(evaluation) <= _rank(best_eval):
                 # A host copy: the runner's buffers are donated to the next chunk and freed.
-                best_params, best_eval = jax.device_get(params), dict(evaluation, iteration=iteration)
+                best_params, best_eval = distributed.fetch(params), dict(evaluation, iteration=iteration)
         row = {"iteration": iteration, **{k: float(np.mean(v)) for k, v in metrics.items()},
                "safety_steps_per_second": float(np.sum(metrics["safety_steps"])) / seconds,
                "forks_per_second": trainer.forks_per_iteration * n / seconds}
