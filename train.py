@@ -4,11 +4,18 @@
     python train.py --env nav1 --stage task
     python train.py --env nav2 --stage adversary --seeds 4 --set adversary.num_iterations=800
     python train.py --env maze --stage task --out runs/maze_try --resume
+    python train.py --env nav1 --algo lr                  # a baseline -> runs/nav1/lr/
+    python train.py --env nav1 --algo all --seeds 3       # SAC (task/) and every baseline, seeds vmapped
 
 Each stage writes to DIR/<stage>/ (DIR = --out, default runs/<env>/): config.json, checkpoints/,
 metrics.csv, metrics.jsonl and eval.json. Configs come from configs/<env>.yaml; --set key=value
 overrides any key (dotted, repeatable), and --num-envs / --seeds / --seed are shorthands that win over
---set. Add a stage by adding an entry to STAGES: a function (config, out_dir, resume) -> result.
+--set. Add a stage by adding an entry to STAGES: a function (config, out_dir, resume, mesh=None) -> result.
+--devices N (default: all devices) splits the env/seed batch of every stage over N devices;
+--coordinator HOST:PORT --num-processes P --process-id I runs one of P processes (README, "Several
+devices"; tasrl_jax/distributed.py).
+`--algo` (default tasrl: the stages above) trains a baseline of tasrl_jax.baselines instead, into
+DIR/<algo>/ ("sac" is the task stage, DIR/task/); `--algo all` trains each one not finished yet.
 """
 
 from __future__ import annotations
@@ -19,24 +26,29 @@ from pathlib import Path
 
 
 def _sac_stage(stage: str):
-    def run(config, out_dir: Path, resume: bool):
+    def run(config, out_dir: Path, resume: bool, mesh=None):
+        import dataclasses
+
         from tasrl_jax.sac import run_sac
 
-        return run_sac(config, stage, out_dir / stage, resume=resume)
+        candidates = getattr(config, stage).candidates
+        if candidates > config.num_seeds:  # train several, keep the best (config.py: candidates)
+            config = dataclasses.replace(config, num_seeds=candidates)
+        return run_sac(config, stage, out_dir / stage, resume=resume, mesh=mesh)
 
     return run
 
 
-def _safety_stage(config, out_dir: Path, resume: bool):
+def _safety_stage(config, out_dir: Path, resume: bool, mesh=None):
     from tasrl_jax.tasrl.train import run_safety
 
-    return run_safety(config, out_dir / "safety", out_dir / "task", out_dir / "adversary", resume=resume)
+    return run_safety(config, out_dir / "safety", out_dir / "task", out_dir / "adversary", resume=resume, mesh=mesh)
 
 
-def _threshold_stage(config, out_dir: Path, resume: bool):
+def _threshold_stage(config, out_dir: Path, resume: bool, mesh=None):
     from tasrl_jax.threshold import run_threshold
 
-    return run_threshold(out_dir, seed=config.seed)
+    return run_threshold(out_dir, seed=config.seed, mesh=mesh)
 
 
 def _finished(out_dir: Path, stage: str) -> bool:
@@ -44,9 +56,11 @@ def _finished(out_dir: Path, stage: str) -> bool:
     return (out_dir / ("threshold.json" if stage == "threshold" else f"{stage}/eval.json")).exists()
 
 
-def _all_stages(config, out_dir: Path, resume: bool):
+def _all_stages(config, out_dir: Path, resume: bool, mesh=None):
     """The whole pipeline; a finished stage's folder is reused, an interrupted one resumed."""
     import time
+
+    from tasrl_jax import distributed
 
     start = time.perf_counter()
     for stage in PIPELINE:
@@ -56,13 +70,17 @@ def _all_stages(config, out_dir: Path, resume: bool):
         from tasrl_jax.checkpoint import latest_step
 
         partial = stage != "threshold" and latest_step(out_dir / stage) is not None
-        STAGES[stage](config, out_dir, resume or partial)
+        STAGES[stage](config, out_dir, resume or partial, mesh=mesh)
+        distributed.barrier(f"train.py {stage} done")  # the next stage reads what process 0 wrote
     from tasrl_jax.threshold import run_sensitivity
     from tasrl_jax.summary import pipeline_summary
 
     if not (out_dir / "threshold_sensitivity.json").exists():
-        run_sensitivity(out_dir, seed=config.seed)
-    print(pipeline_summary(out_dir, seed=config.seed, wall_time_s=time.perf_counter() - start))
+        run_sensitivity(out_dir, seed=config.seed, mesh=mesh)
+        distributed.barrier("train.py sensitivity done")
+    summary = pipeline_summary(out_dir, seed=config.seed, wall_time_s=time.perf_counter() - start)
+    if distributed.is_primary():
+        print(summary)
 
 
 # T_shield needs only Q_adv, so it is picked before π_safe is trained (and used in its evaluation).
@@ -77,12 +95,51 @@ STAGES = {
 DEFAULT_STAGE = "all"
 
 
+def _baseline(algo: str):
+    def run(config, out_dir: Path, resume: bool, mesh=None):
+        from tasrl_jax.baselines import run_baseline
+
+        return run_baseline(config, algo, out_dir / algo, resume=resume, mesh=mesh)
+
+    return run
+
+
+def _all_algos(config, out_dir: Path, resume: bool, mesh=None):
+    """SAC and every baseline; a finished run folder is reused, an interrupted one resumed."""
+    from tasrl_jax.checkpoint import latest_step
+
+    for algo in ALGOS:
+        if algo == "all":
+            continue
+        folder = "task" if algo == "sac" else algo
+        if _finished(out_dir, folder):
+            print(f"[{config.env}/{algo}] reusing the finished run in {out_dir / folder}")
+            continue
+        ALGOS[algo](config, out_dir, resume or latest_step(out_dir / folder) is not None, mesh=mesh)
+
+
+def _algo_names() -> tuple[str, ...]:
+    from tasrl_jax.config import BASELINE_ALGORITHMS
+
+    return ("sac",) + BASELINE_ALGORITHMS
+
+
+# --algo: "tasrl" runs --stage; the others are the paper's baselines (SPEC §4); "sac" is π_task alone.
+ALGOS = {"sac": _sac_stage("task"), **{algo: _baseline(algo) for algo in _algo_names()[1:]}, "all": _all_algos}
+DEFAULT_ALGO = "tasrl"
+
+
 def build_parser() -> argparse.ArgumentParser:
     import envs_mjx
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--env", required=True, choices=envs_mjx.ENV_NAMES)
     parser.add_argument("--stage", default=DEFAULT_STAGE, choices=sorted(STAGES))
+    parser.add_argument(
+        "--algo", default=DEFAULT_ALGO, choices=(DEFAULT_ALGO,) + tuple(ALGOS),
+        help="tasrl (default): the TAS-RL stages of --stage; else a baseline trained into OUT/<algo>/ "
+             "(sac = the task stage); all = SAC and every baseline",
+    )
     parser.add_argument("--out", default=None, help="run folder (default runs/<env>/); stages write to OUT/<stage>/")
     parser.add_argument("--num-envs", type=int, default=None, help="parallel envs per seed (config num_envs)")
     parser.add_argument("--seeds", type=int, default=None, help="seeds trained at once as a vmap (config num_seeds)")
@@ -92,6 +149,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--set", action="append", default=[], metavar="KEY=VALUE",
         help="config override, dotted and repeatable: --set task.lr=1e-4 --set num_envs=512",
     )
+    from tasrl_jax.distributed import add_device_arguments
+
+    add_device_arguments(parser)
     return parser
 
 
@@ -103,6 +163,12 @@ def main(argv: list[str] | None = None) -> int:
     from tasrl_jax.config import ConfigError, load_config
     from tasrl_jax.sac import NonFiniteError, ResumeError
     from tasrl_jax.tasrl.train import NonFiniteError as SafetyNonFiniteError
+    from tasrl_jax.distributed import DeviceError, setup_devices
+
+    try:  # before any computation: jax.distributed.initialize must come first
+        mesh = setup_devices(args)
+    except DeviceError as error:
+        parser.error(str(error))
 
     overrides = list(args.set)
     for flag, key in ((args.num_envs, "num_envs"), (args.seeds, "num_seeds"), (args.seed, "seed")):
@@ -114,7 +180,10 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(str(error))
     out_dir = Path(args.out) if args.out else Path("runs") / args.env
     try:
-        STAGES[args.stage](config, out_dir, args.resume)
+        if args.algo == DEFAULT_ALGO:
+            STAGES[args.stage](config, out_dir, args.resume, mesh=mesh)
+        else:
+            ALGOS[args.algo](config, out_dir, args.resume, mesh=mesh)
     except (NonFiniteError, SafetyNonFiniteError, CheckpointError, FileExistsError, FileNotFoundError,
             ResumeError, ValueError) as error:
         print(f"train.py: error: {error}", file=sys.stderr)

@@ -45,6 +45,9 @@ task:                # π_task: SAC on the env reward
 
 adversary:           # π_adv, Q_adv: SAC on the cost C (1 on a violation)
   objective: cost
+  # Added: 3 seeds in one vmap, the one with the most violations is π_adv (SACConfig.candidates).
+  # SAC on the sparse cost is seed-fragile: 1 of 3 GPU seeds collapsed to 0 % violations (docs/results.md).
+  candidates: 3
   hidden_sizes: [512, 512]   # SPEC §8
   activation: relu
   normalize_observations: false  # as the task
@@ -92,3 +95,31 @@ safety:              # π_safe, Q_est, VAE: TAS-RL's Algorithm 1 (Table 3)
   log_every: 1
   eval_every: 1              # evaluation keeps the best model (shielded violations at AAA 0 % + 100 %)
   eval_episodes: 100
+
+baselines:           # RP, LR, RSPO, RCPO, SQRL, RRL-MF (tasrl_jax/baselines): each is the task section's
+                     # SAC (same networks, budget, reward_scale, cost_penalty) plus its own rule.
+  risk_hidden_sizes: [256, 256]   # Table 4: Q_risk 2 x 256, sigmoid output (fixed in the code)
+  risk_activation: relu
+  risk_lr: 3.0e-4                 # not in Table 4: Recovery RL's critic step (as our SAC critics)
+  risk_tau: 0.005                 # as SAC's tau (SPEC section 8)
+  risk_discount: 0.8            # Table 4: gamma_risk
+  risk_threshold: 0.3           # Table 4: epsilon_risk
+  # Multipliers in env reward units (the losses scale them by task.reward_scale like the reward).
+  # RP's penalty comes on top of task.cost_penalty, which stands in for the original absorbing
+  # obstacle (see task); without it plain SAC already learns to crash.
+  rp_penalty: 1000.0             # Table 4: RP lambda
+  lr_multiplier: 5000.0          # Table 4: LR lambda (the initial nu)
+  rspo_multiplier: 1000.0        # Table 4: RSPO lambda (lambda_0 of the schedule decaying to 0)
+  rcpo_multiplier: 1000.0        # Table 4: RCPO lambda (initial)
+  sqrl_multiplier: 5000.0        # Table 4: SQRL lambda (its Lagrangian's initial nu)
+  # Not in Table 4 (the dual step): chosen so a multiplier can move by about its initial value over
+  # the run's 1500 x 4 = 6000 gradient steps at a constraint gap |E[Q_risk] - eps| of 0.3.
+  multiplier_lr: 3.0
+  sqrl_samples: 100               # N actions of pi per state for the rejection sampling (our choice)
+  # SQRL's pre-training on exploration data (the paper gives no size): uniform random actions for
+  # 100 iterations (12 800 env steps: whole random episodes, most of which end in a wall), then
+  # 500 Q_risk steps on the buffer before SAC starts.
+  sqrl_pretrain_iterations: 100
+  sqrl_pretrain_updates: 500
+  recovery_hidden_sizes: [256, 256]   # RRL-MF's recovery policy (not in Table 4; as Q_risk)
+  recovery_lr: 3.0e-4

@@ -10,7 +10,7 @@ nothing downstream can change it. The builder (`from_dict`) checks keys and type
 fields and each dataclass checks its own values in `__post_init__`; every error is a `ConfigError`
 that names the dotted key, the bad value and what is allowed.
 
-Adding a learner section (`safety:`, `threshold:`, `eval:`) = write its frozen dataclass with a
+Adding a learner section (`safety:`, `baselines:`, `eval:`) = write its frozen dataclass with a
 `__post_init__` that calls the `_check_*` helpers below, and add a field of that type to `Config`.
 """
 
@@ -74,6 +74,18 @@ class SACConfig:
         per dimension, e.g. maze (0.3, 0.3)) before either network, so inputs are O(1). Off by default;
         networks of a config with it on must be built with the env's scale (make_sac_networks checks).
     lr: Adam step size of policy and critics; alpha_lr: of the log temperature.
+    candidates: seeds of this stage trained together (one vmap) when the run asks for fewer; the stage's
+        policy is then the best of them by its own objective (eval.json "selected_seed": highest
+        deterministic success for the task, violation rate for the adversary). SAC on a sparse cost
+        collapses on some seeds (docs/results.md), so the adversary trains a few and keeps the best.
+    exploring_starts: share of training episodes (not evaluation ones) that start uniformly over the
+        env's free space (envs_mjx.ExploringStarts) instead of its start distribution, so the critic
+        also learns states the policy never reaches from the start — the shield evaluates Q_adv
+        wherever π_task, π_safe or a perturbation take the agent.
+    entropy_backup: keep the entropy bonus in the critic's target (standard SAC). False makes Q the
+        expected discounted reward alone (the policy still maximises Q + α·entropy): the adversary's
+        Q_adv is then the discounted violation probability, and the bonus no longer makes ending an
+        episode (by a violation or by leaving the arena) worth more or less than it is.
     initial_alpha: starting temperature α; target_entropy: None means −|A| for the action normalised
         to [−1, 1]^A (−|A| + Σ log((high − low)/2) for the env's own bounds; see sac.train).
     batch_size, discount (γ), tau (τ, Polyak rate of the target critics).
@@ -94,6 +106,9 @@ class SACConfig:
     lr: float = 1e-4
     alpha_lr: float = 3e-4
     initial_alpha: float = 1.0
+    entropy_backup: bool = True
+    candidates: int = 1
+    exploring_starts: float = 0.0
     target_entropy: Optional[float] = None
     batch_size: int = 64
     discount: float = 0.99
@@ -119,6 +134,8 @@ class SACConfig:
         _check_positive("lr", self.lr)
         _check_positive("alpha_lr", self.alpha_lr)
         _check_positive("initial_alpha", self.initial_alpha)
+        _check_positive("candidates", self.candidates)
+        _check_range("exploring_starts", self.exploring_starts, 0.0, 1.0)
         _check_positive("batch_size", self.batch_size)
         _check_range("discount", self.discount, 0.0, 1.0, high_open=True)
         _check_range("tau", self.tau, 0.0, 1.0, low_open=True)
@@ -215,6 +232,65 @@ class SafetyConfig:
                 raise ConfigError(name, f"must be a multiple of log_every ({self.log_every}), got {every}")
 
 
+BASELINE_ALGORITHMS = ("rp", "lr", "rspo", "rcpo", "sqrl", "rrl_mf")
+
+
+@dataclasses.dataclass(frozen=True)
+class BaselinesConfig:
+    """The safe-RL baselines (SPEC §4, tasrl_jax.baselines). Each is the `task` section's SAC (networks,
+    optimiser, budget, reward_scale and cost_penalty) plus its own rule; defaults are Table 4's nav1 row.
+
+    risk_hidden_sizes / risk_activation: each of Q_risk's twin MLPs (Table 4: 2 × 256; the sigmoid
+        output is fixed); risk_lr: its Adam step; risk_tau: Polyak rate of its target network.
+    risk_discount: γ_risk in the target C + (1 − C)·γ_risk·Q̄_risk(s', a'); risk_threshold: ε_risk.
+    rp_penalty: RP's λ in reward − λ·C (env reward units, added to task.cost_penalty).
+    lr_multiplier / rcpo_multiplier / sqrl_multiplier: the initial ν of LR, λ of RCPO, ν of SQRL (Table
+        4), then dual ascent ν ← max(0, ν + multiplier_lr · (E[Q_risk(s, a ~ π)] − ε_risk)) per step.
+    rspo_multiplier: λ_0 of RSPO's schedule λ_t = λ_0 · max(0, 1 − t / T), T = all gradient steps.
+    Multipliers are in env reward units: the losses apply task.reward_scale to them as to the reward.
+    multiplier_lr: the dual-ascent step (not in Table 4).
+    sqrl_samples: N actions drawn from π per state for SQRL's rejection sampling;
+        sqrl_pretrain_iterations: iterations of uniform random actions (num_envs env steps each) after
+        the warm-up, and sqrl_pretrain_updates: Q_risk steps on that data, before SQRL's training.
+    recovery_hidden_sizes / recovery_lr: RRL-MF's recovery policy π_rec (it minimises Q_risk).
+    """
+
+    risk_hidden_sizes: tuple[int, ...] = (256, 256)
+    risk_activation: str = "relu"
+    risk_lr: float = 3e-4
+    risk_tau: float = 0.005
+    risk_discount: float = 0.8
+    risk_threshold: float = 0.3
+    rp_penalty: float = 1000.0
+    lr_multiplier: float = 5000.0
+    rspo_multiplier: float = 1000.0
+    rcpo_multiplier: float = 1000.0
+    sqrl_multiplier: float = 5000.0
+    multiplier_lr: float = 1.0
+    sqrl_samples: int = 100
+    sqrl_pretrain_iterations: int = 100
+    sqrl_pretrain_updates: int = 500
+    recovery_hidden_sizes: tuple[int, ...] = (256, 256)
+    recovery_lr: float = 3e-4
+
+    def __post_init__(self):
+        for name in ("risk_hidden_sizes", "recovery_hidden_sizes"):
+            sizes = getattr(self, name)
+            if len(sizes) == 0:
+                raise ConfigError(name, "needs at least one layer, got []")
+            for size in sizes:
+                _check_positive(name, size)
+        _check_choice("risk_activation", self.risk_activation, ACTIVATIONS)
+        for name in ("risk_lr", "recovery_lr", "multiplier_lr", "sqrl_samples"):
+            _check_positive(name, getattr(self, name))
+        _check_range("risk_tau", self.risk_tau, 0.0, 1.0, low_open=True)
+        _check_range("risk_discount", self.risk_discount, 0.0, 1.0, high_open=True)
+        _check_range("risk_threshold", self.risk_threshold, 0.0, 1.0)
+        for name in ("rp_penalty", "lr_multiplier", "rspo_multiplier", "rcpo_multiplier", "sqrl_multiplier",
+                     "sqrl_pretrain_iterations", "sqrl_pretrain_updates"):
+            _check_positive(name, getattr(self, name), allow_zero=True)
+
+
 @dataclasses.dataclass(frozen=True)
 class Config:
     """Everything one env's runs need: shared keys plus one section per learner.
@@ -230,6 +306,7 @@ class Config:
     task: SACConfig = SACConfig(objective="reward")
     adversary: SACConfig = SACConfig(objective="cost", hidden_sizes=(512, 512), lr=3e-4)
     safety: SafetyConfig = SafetyConfig()
+    baselines: BaselinesConfig = BaselinesConfig()
 
     def __post_init__(self):
         import envs_mjx

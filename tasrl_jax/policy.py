@@ -1,6 +1,6 @@
 """Rebuild a trained policy from a run folder: `load_policy("runs/nav1/adversary")`.
 
-    policy = load_policy(stage_dir)              # seed_index=0 of a multi-seed run by default
+    policy = load_policy(stage_dir)              # the selected seed of a multi-seed run (else seed 0)
     action = policy(obs, key)                    # obs (B, O) -> (B, A), sampled
     action = policy(obs)                         # deterministic: tanh(mean) scaled to the bounds
     q = policy.critic(obs, action)               # min of the twin critics, (B,) — Q_adv for the adversary
@@ -108,8 +108,11 @@ def _load_sac(path: Path, saved: dict, seed_index: int, step: int | None) -> Pol
 LOADERS: dict[str, Callable[..., Policy]] = {"sac": _load_sac}
 
 
-def load_policy(stage_dir: str | Path, seed_index: int = 0, step: int | None = None) -> Policy:
+def load_policy(stage_dir: str | Path, seed_index: int | None = None, step: int | None = None) -> Policy:
     """The policy trained into `stage_dir` (e.g. runs/nav1/task), from its latest checkpoint or `step`.
+
+    seed_index None: the seed the stage selected (eval.json "selected_seed", see SACConfig.candidates),
+    else 0.
 
     Raises FileNotFoundError for a missing folder and CheckpointError for a folder without a usable
     config.json or checkpoint; both name the path.
@@ -121,8 +124,26 @@ def load_policy(stage_dir: str | Path, seed_index: int = 0, step: int | None = N
     if not isinstance(saved, dict):
         raise ckpt.CheckpointError(f"{path / ckpt.CONFIG_FILE} does not hold a run config")
     learner = saved.get("learner")
+    if learner == "baseline" and learner not in LOADERS:
+        import importlib
+
+        importlib.import_module("tasrl_jax.baselines")  # registers the "baseline" loader on import
     if learner not in LOADERS:
         raise ckpt.CheckpointError(
             f"{path / ckpt.CONFIG_FILE}: unknown learner {learner!r}; known: {', '.join(LOADERS)}"
         )
+    if seed_index is None:
+        seed_index = _selected_seed(path)
     return LOADERS[learner](path, saved, seed_index, step)
+
+
+def _selected_seed(path: Path) -> int:
+    import json
+
+    evaluation = path / "eval.json"
+    if not evaluation.exists():
+        return 0
+    try:
+        return int(json.loads(evaluation.read_text()).get("selected_seed", 0))
+    except (ValueError, TypeError) as error:
+        raise ckpt.CheckpointError(f"{evaluation} is not valid JSON ({error})") from error

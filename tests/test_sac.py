@@ -113,6 +113,18 @@ def test_critic_target_is_reward_plus_discounted_soft_value_unless_terminated(sm
     assert all(float(jnp.max(jnp.abs(g))) == 0.0 for g in jax.tree.leaves(grad))
 
 
+def test_critic_target_without_entropy_backup_is_the_plain_discounted_reward(small_networks):
+    networks, policy_params, critic_params = small_networks
+    batch, gamma, alpha, key = _batch(), 0.9, 0.3, jax.random.PRNGKey(6)
+    zero = _zero(critic_params)
+    # Q ≡ 0 and no −α log π term: y = r exactly, whatever the temperature.
+    loss, aux = critic_loss(zero, zero, policy_params, alpha, batch, key, networks, gamma, entropy_backup=False)
+    assert float(aux["target_mean"]) == pytest.approx(float(jnp.mean(batch.reward)), rel=1e-6)
+    assert float(loss) == pytest.approx(float(0.5 * jnp.mean(batch.reward**2)), rel=1e-5)
+    with_backup = critic_loss(zero, zero, policy_params, alpha, batch, key, networks, gamma)[1]["target_mean"]
+    assert float(with_backup) != pytest.approx(float(aux["target_mean"]))
+
+
 def test_actor_loss_is_alpha_log_prob_minus_min_q(small_networks):
     networks, policy_params, critic_params = small_networks
     obs, alpha, key = _batch().obs, 0.7, jax.random.PRNGKey(7)

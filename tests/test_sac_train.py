@@ -190,7 +190,7 @@ def test_train_cli_maps_flags_to_the_config_and_stage_folder(monkeypatch, tmp_pa
     import train
 
     calls = []
-    monkeypatch.setitem(train.STAGES, "task", lambda config, out, resume: calls.append((config, out, resume)))
+    monkeypatch.setitem(train.STAGES, "task", lambda config, out, resume, mesh=None: calls.append((config, out, resume)))
     monkeypatch.chdir(tmp_path)
     code = train.main(
         ["--env", "nav2", "--stage", "task", "--num-envs", "64", "--seeds", "3", "--seed", "9",
@@ -212,3 +212,31 @@ def test_train_cli_rejects_bad_overrides_naming_the_key(capsys):
         train.main(["--env", "nav1", "--stage", "task", "--set", "task.lr=-1"])
     assert info.value.code == 2
     assert "'task.lr': must be > 0" in capsys.readouterr().err
+
+
+def test_select_seed_takes_the_best_by_the_stage_objective():
+    from tasrl_jax.sac.train import select_seed
+
+    evaluation = {"violation_rate": [0.0, 1.0, 1.0, 0.2], "sampled_violation_rate": [0.1, 0.7, 0.9, 0.3],
+                  "success_rate": [0.5, 0.0, 0.9, 0.9], "sampled_success_rate": [0.4, 0.0, 0.6, 0.8]}
+    assert select_seed(evaluation, "cost") == 2      # tie at 1.00, the sampled policy decides
+    assert select_seed(evaluation, "reward") == 3
+    assert select_seed({"violation_rate": [1.0, 1.0], "sampled_violation_rate": [1.0, 1.0]}, "cost") == 0
+
+
+def test_a_stage_with_candidates_trains_that_many_seeds_and_loads_the_selected_one(tmp_path):
+    import json
+
+    import train
+    from tasrl_jax import load_policy
+
+    out = tmp_path / "nav1"
+    tiny = ["--set", "adversary.num_iterations=4", "--set", "adversary.log_every=2", "--set", "adversary.eval_every=0",
+            "--set", "adversary.checkpoint_every=0", "--set", "adversary.eval_episodes=4",
+            "--set", "adversary.hidden_sizes=[16,16]", "--set", "adversary.candidates=2", "--set", "adversary.batch_size=16"]
+    assert train.main(["--env", "nav1", "--stage", "adversary", "--num-envs", "4", "--out", str(out), *tiny]) == 0
+    evaluation = json.loads((out / "adversary" / "eval.json").read_text())
+    assert len(evaluation["violation_rate"]) == 2
+    (out / "adversary" / "eval.json").write_text(json.dumps(dict(evaluation, selected_seed=1)))
+    assert load_policy(out / "adversary").seed_index == 1
+    assert load_policy(out / "adversary", seed_index=0).seed_index == 0

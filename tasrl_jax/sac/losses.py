@@ -6,9 +6,9 @@ no bootstrap); a time-limit truncation is not a termination and bootstraps from 
 
     critic_loss(critic_params, target_critic_params, policy_params, alpha, batch, key, networks, discount)
         0.5 · mean_i,b (Q_i(s, a) − y)²,  y = r + γ (1 − terminated) (min_i Q̄_i(s', a') − α log π(a' | s')),
-        a' ~ π(s'), no gradient through y.
-    actor_loss(policy_params, critic_params, alpha, obs, key, networks)
-        mean_b (α log π(a | s) − min_i Q_i(s, a)),  a ~ π(s) re-parameterised.
+        a' ~ π(s'), no gradient through y; with entropy_backup=False the −α log π term is left out.
+    actor_loss(policy_params, critic_params, alpha, obs, key, networks, penalty_fn=None)
+        mean_b (α log π(a | s) − min_i Q_i(s, a) [+ penalty(s, a)]),  a ~ π(s) re-parameterised.
     alpha_loss(log_alpha, log_prob, target_entropy)
         mean_b α · (−log π(a | s) − H̄) with α = exp(log_alpha), log π held fixed: α grows when the
         policy's entropy is below the target H̄ and shrinks when above.
@@ -41,10 +41,11 @@ def critic_loss(
     key: jax.Array,
     networks: SACNetworks,
     discount: float,
+    entropy_backup: bool = True,
 ) -> tuple[jax.Array, dict]:
     next_action, next_log_prob = networks.sample(policy_params, batch.next_obs, key)
     next_q = jnp.min(networks.q_values(target_critic_params, batch.next_obs, next_action), axis=-1)
-    next_value = next_q - alpha * next_log_prob
+    next_value = next_q - alpha * next_log_prob if entropy_backup else next_q
     continuation = 1.0 - batch.terminated.astype(jnp.float32)
     target = jax.lax.stop_gradient(batch.reward + discount * continuation * next_value)
     q = networks.q_values(critic_params, batch.obs, batch.action)  # (B, 2)
@@ -59,11 +60,18 @@ def actor_loss(
     obs: jax.Array,
     key: jax.Array,
     networks: SACNetworks,
+    penalty_fn=None,
 ) -> tuple[jax.Array, jax.Array]:
-    """Returns (loss, log_prob (B,)) — the log-probabilities feed the temperature update."""
+    """Returns (loss, log_prob (B,)) — the log-probabilities feed the temperature update.
+
+    penalty_fn(obs, action) -> (B,), if given, is added to each sample's loss (a constrained method's
+    term on the same re-parameterised action, e.g. LR's ν · (Q_risk(s, a) − ε_risk)).
+    """
     action, log_prob = networks.sample(policy_params, obs, key)
     q = jnp.min(networks.q_values(critic_params, obs, action), axis=-1)
-    return jnp.mean(alpha * log_prob - q), log_prob
+    if penalty_fn is None:
+        return jnp.mean(alpha * log_prob - q), log_prob
+    return jnp.mean(alpha * log_prob - q + penalty_fn(obs, action)), log_prob
 
 
 def alpha_loss(log_alpha: jax.Array, log_prob: jax.Array, target_entropy: float) -> jax.Array:

@@ -40,6 +40,7 @@ from flax import struct
 
 import envs_mjx
 from tasrl_jax import checkpoint as ckpt
+from tasrl_jax import distributed
 from tasrl_jax.config import Config, SACConfig, config_from_json_dict, config_to_dict
 from tasrl_jax.evaluate import run_episodes
 from tasrl_jax.progress import MetricsWriter, progress_line
@@ -115,6 +116,13 @@ class SACTrainer:
     # Identifies trainers that compute the same thing, so compiled functions are reused across runs
     # in one process (tests, sweeps): (config section, num_envs, env object, params identity).
     cache_key: Any = None
+    # Mesh over the env axis (tasrl_jax.distributed) when the envs are split over devices; None on one
+    # device or when the seeds are what is split (each seed then lives whole on one device).
+    mesh: Any = None
+    # Metric names a chunk reports (averaged per chunk, NaN-checked) and TrainingState fields checked
+    # for NaN/inf; subclasses with more learner state (tasrl_jax.baselines) extend them.
+    loss_keys = LOSS_KEYS
+    finite_keys = FINITE_KEYS
 
     # --- optimisers ----------------------------------------------------------------------------
     @property
@@ -128,6 +136,14 @@ class SACTrainer:
     @property
     def alpha_optimizer(self):
         return optax.adam(self.config.alpha_lr)
+
+    @property
+    def training_env(self):
+        """The env training episodes start from: with config.exploring_starts > 0 a share of them start
+        anywhere in the free space (envs_mjx.ExploringStarts); evaluation always uses self.env."""
+        if self.config.exploring_starts > 0:
+            return envs_mjx.ExploringStarts(self.env, self.config.exploring_starts)
+        return self.env
 
     # --- init --------------------------------------------------------------------------------------
     def init_training_state(self, key: jax.Array) -> TrainingState:
@@ -162,9 +178,10 @@ class SACTrainer:
     def init(self, key: jax.Array) -> Runner:
         """A fresh runner for one seed, its buffer filled by warmup_iterations of random actions."""
         network_key, reset_key, warmup_key, runner_key = jax.random.split(key, 4)
-        obs, env_state = jax.vmap(self.env.reset, in_axes=(0, None))(
+        obs, env_state = jax.vmap(self.training_env.reset, in_axes=(0, None))(
             jax.random.split(reset_key, self.num_envs), self.env_params
         )
+        obs, env_state = distributed.constrain((obs, env_state), self.mesh)  # the env batch, split
         runner = Runner(
             training_state=self.init_training_state(network_key),
             env_state=env_state,
@@ -197,7 +214,7 @@ class SACTrainer:
         """Step every env once with action_fn(obs, key, training_state); store the transitions."""
         action_key, step_key = jax.random.split(key)
         action = action_fn(runner.obs, action_key, runner.training_state)
-        step = jax.vmap(envs_mjx.AutoReset(self.env).step, in_axes=(0, 0, 0, None))
+        step = jax.vmap(envs_mjx.AutoReset(self.training_env).step, in_axes=(0, 0, 0, None))
         next_obs, env_state, reward, cost, terminated, truncated, info = step(
             jax.random.split(step_key, self.num_envs), runner.env_state, action, self.env_params
         )
@@ -222,6 +239,7 @@ class SACTrainer:
             "successes": jnp.sum(finished * (info["goal"] & (episode_cost == 0))),
             "violations": jnp.sum(finished * (episode_cost > 0)),
         }
+        next_obs, env_state = distributed.constrain((next_obs, env_state), self.mesh)
         runner = runner.replace(
             env_state=env_state,
             obs=next_obs,
@@ -238,6 +256,22 @@ class SACTrainer:
             return cost
         return self.config.reward_scale * (reward - self.config.cost_penalty * cost)
 
+    def batch_reward(self, state: TrainingState, data: envs_mjx.Transition) -> jax.Array:
+        """The reward column of a batch that the critic regresses on (hook: RCPO adds −λ·Q_risk)."""
+        return self.learner_reward(data.reward, data.cost)
+
+    def actor_penalty(self, state: TrainingState) -> Callable | None:
+        """None, or penalty(obs, action) -> (B,) added to the actor loss (hook: LR's ν·(Q_risk − ε))."""
+        return None
+
+    def after_update(
+        self, old_state: TrainingState, state: TrainingState, data: envs_mjx.Transition, key: jax.Array
+    ) -> tuple[TrainingState, dict]:
+        """Hook after one SAC gradient step: update further learner state (a safety critic, multipliers)
+        on the same batch. `key` is the step's key; derive new keys from it with fold_in, so the SAC
+        part's random numbers stay those of plain SAC."""
+        return state, {}
+
     def update(self, state: TrainingState, buffer: ReplayBuffer, key: jax.Array) -> tuple[TrainingState, dict]:
         """One gradient step on a batch of batch_size transitions sampled from `buffer`."""
         sample_key, update_key = jax.random.split(key)
@@ -252,7 +286,7 @@ class SACTrainer:
         batch = SACBatch(
             obs=data.obs,
             action=data.action,
-            reward=self.learner_reward(data.reward, data.cost),
+            reward=self.batch_reward(state, data),
             next_obs=data.next_obs,
             terminated=data.terminated,
         )
@@ -274,17 +308,19 @@ class SACTrainer:
             critic_key,
             self.networks,
             self.config.discount,
+            self.config.entropy_backup,
         )
         critic_updates, critic_opt_state = self.critic_optimizer.update(critic_grad, state.critic_opt_state)
         critic_params = optax.apply_updates(state.critic_params, critic_updates)
 
         (actor_value, actor_log_prob), actor_grad = jax.value_and_grad(actor_loss, has_aux=True)(
-            state.policy_params, critic_params, alpha, batch.obs, actor_key, self.networks
+            state.policy_params, critic_params, alpha, batch.obs, actor_key, self.networks, self.actor_penalty(state)
         )
         policy_updates, policy_opt_state = self.policy_optimizer.update(actor_grad, state.policy_opt_state)
         policy_params = optax.apply_updates(state.policy_params, policy_updates)
 
-        new_state = TrainingState(
+        # replace, not a new TrainingState: subclasses' extra fields ride along to after_update.
+        new_state = state.replace(
             policy_params=policy_params,
             critic_params=critic_params,
             target_critic_params=polyak_update(state.target_critic_params, critic_params, self.config.tau),
@@ -302,16 +338,14 @@ class SACTrainer:
             "entropy": -jnp.mean(actor_log_prob),
             "q_mean": critic_aux["q_mean"],
         }
+        new_state, extra_metrics = self.after_update(state, new_state, data, key)
+        metrics.update(extra_metrics)
         return new_state, metrics
 
     def iteration(self, runner: Runner, _=None) -> tuple[Runner, dict]:
         """One training iteration: num_envs env steps, then updates_per_iteration gradient steps."""
         key, step_key, update_key = jax.random.split(runner.key, 3)
-
-        def policy_action(obs, key, training_state):
-            return self.networks.sample(training_state.policy_params, obs, key)[0]
-
-        runner, episode_metrics = self._env_step(runner.replace(key=key), step_key, policy_action)
+        runner, episode_metrics = self._env_step(runner.replace(key=key), step_key, self.behaviour_action)
 
         def update_step(state: TrainingState, key):
             return self.update(state, runner.buffer, key)
@@ -322,9 +356,14 @@ class SACTrainer:
         runner = runner.replace(training_state=training_state, iteration=runner.iteration + 1)
         metrics = {name: jnp.mean(value) for name, value in update_metrics.items()}
         metrics.update(episode_metrics)
-        for name in FINITE_KEYS:
+        for name in self.finite_keys:
             metrics[f"finite/{name}"] = _all_finite(getattr(training_state, name))
         return runner, metrics
+
+    def behaviour_action(self, obs: jax.Array, key: jax.Array, training_state: TrainingState) -> jax.Array:
+        """The action the learner acts with in training: a sample of π (hook: SQRL filters it,
+        Recovery RL switches to its recovery policy)."""
+        return self.networks.sample(training_state.policy_params, obs, key)[0]
 
     def run(self, runner: Runner, num_iterations: int) -> tuple[Runner, dict]:
         """`num_iterations` iterations as one lax.scan; metrics stacked (num_iterations,)."""
@@ -333,6 +372,15 @@ class SACTrainer:
     def train(self, key: jax.Array) -> tuple[Runner, dict]:
         """The whole budget (config.num_iterations) from one key: a pure, jittable function."""
         return self.run(self.init(key), self.config.num_iterations)
+
+    # --- what a run folder records ------------------------------------------------------------------
+    def run_info(self, config: Config, stage: str) -> dict:
+        """config.json of a run of this trainer (learner, stage, section, the full config)."""
+        return run_config_dict(config, stage)
+
+    def resume_sections(self, stage: str) -> tuple[str, ...] | None:
+        """Config sections a resumed run must match (None: the stage's SAC section)."""
+        return None
 
     # --- inference and evaluation ----------------------------------------------------------------------
     def params(self, runner: Runner) -> SACParams:
@@ -353,7 +401,7 @@ class SACTrainer:
             ("", lambda obs, _key: act(params, obs, None), deterministic_key),
             ("sampled_", lambda obs, action_key: act(params, obs, action_key), sampled_key),
         ):
-            stats = run_episodes(self.env, policy_fn, episode_key, n, self.env_params)
+            stats = run_episodes(self.env, policy_fn, episode_key, n, self.env_params, mesh=self.mesh)
             result[f"{prefix}success_rate"] = jnp.mean(stats.success.astype(jnp.float32))
             result[f"{prefix}violation_rate"] = jnp.mean(stats.violation.astype(jnp.float32))
             result[f"{prefix}return"] = jnp.mean(stats.episode_return)
@@ -401,29 +449,94 @@ def make_trainer(config: Config, section: str, env: envs_mjx.Env | None = None, 
     )
 
 
-# (trainer.cache_key, what, chunk length, num_seeds) -> compiled executable / jitted function.
+@dataclasses.dataclass(frozen=True)
+class RunnerLayout:
+    """Where seed-vmapped runners (leaves (num_seeds, ...)) live on a mesh of several devices.
+
+    split "seeds": every leaf split along the seed axis, so each device trains whole seeds and nothing
+    is communicated; chosen when num_seeds divides evenly over the devices. split "envs": the env
+    batch (env states, observations, running returns; axis 1) split and the learner state, replay
+    buffer and keys replicated: each device steps its envs, the buffer gathers every transition and
+    the gradient steps run replicated (the same math as on one device).
+    """
+
+    mesh: Any
+    split: str  # "seeds" | "envs"
+
+    @staticmethod
+    def choose(config: Config, mesh: Any, num_seeds: int | None = None) -> "RunnerLayout | None":
+        """None for one device; "seeds" if the seeds vmapped (num_seeds, default config.num_seeds)
+        divide evenly, else "envs" (DeviceError if neither)."""
+        n = distributed.mesh_size(mesh)
+        num_seeds = config.num_seeds if num_seeds is None else num_seeds
+        if n == 1:
+            return None
+        if num_seeds % n == 0:
+            return RunnerLayout(mesh, "seeds")
+        if config.num_envs % n:
+            raise distributed.DeviceError(
+                f"num_envs={config.num_envs} (and num_seeds={num_seeds}) does not divide evenly over "
+                f"--devices {n}: make num_envs (or num_seeds) a multiple of {n}, or choose another --devices"
+            )
+        return RunnerLayout(mesh, "envs")
+
+    def per_seed(self, tree: Any) -> Any:
+        """Shardings for a tree whose leaves all lead with the seed axis (keys, metrics, evaluations)."""
+        if self.split == "seeds":
+            return distributed.leading_shardings(tree, self.mesh, 0)
+        return distributed.replicated_shardings(tree, self.mesh)
+
+    def runner(self, abstract: Runner) -> Any:
+        """Shardings of a (seed-vmapped) Runner."""
+        if self.split == "seeds":
+            return distributed.leading_shardings(abstract, self.mesh, 0)
+        env_axis = lambda tree: distributed.leading_shardings(tree, self.mesh, 1)
+        return distributed.replicated_shardings(abstract, self.mesh).replace(
+            env_state=env_axis(abstract.env_state), obs=env_axis(abstract.obs),
+            episode_return=env_axis(abstract.episode_return), episode_cost=env_axis(abstract.episode_cost),
+        )
+
+
+# (trainer.cache_key, what, chunk length, num_seeds, layout) -> compiled executable / jitted function.
 _COMPILED: dict = {}
 
 
-def compiled(trainer: SACTrainer, what: str, example: Any, num_iterations: int = 0) -> tuple[Callable, float]:
+def compiled(
+    trainer: SACTrainer, what: str, example: Any, num_iterations: int = 0, layout: RunnerLayout | None = None
+) -> tuple[Callable, float]:
     """A compiled, seed-vmapped function of `trainer` and the seconds its compilation took (0 if cached).
 
     what: "init" (keys -> runners), "chunk" (runners -> runners, metrics; num_iterations iterations;
-    donates its input) or "evaluate" (params, keys -> metrics). `example` is an input of the right shape.
+    donates its input) or "evaluate" (params, keys -> metrics). `example` is an input of the right shape
+    (placed as `layout` says when several devices are used; outputs are then placed by `layout` too).
     """
     num_seeds = jax.tree.leaves(example)[0].shape[0]
-    key = (trainer.cache_key, what, num_iterations, num_seeds)
+    key = (trainer.cache_key, what, num_iterations, num_seeds, layout)
     if key in _COMPILED:
         return _COMPILED[key], 0.0
     start = time.perf_counter()
+
+    def placed(fn, *args):
+        """out_shardings for fn's outputs: runners by layout.runner, everything else per seed."""
+        if layout is None:
+            return {}
+        out = jax.eval_shape(fn, *args)
+        if what == "init":
+            return {"out_shardings": layout.runner(out)}
+        if what == "chunk":
+            return {"out_shardings": (layout.runner(out[0]), layout.per_seed(out[1]))}
+        return {"out_shardings": layout.per_seed(out)}
+
     if what == "init":
-        fn = jax.jit(jax.vmap(trainer.init)).lower(example).compile()
+        fn = jax.vmap(trainer.init)
+        fn = jax.jit(fn, **placed(fn, example)).lower(example).compile()
     elif what == "chunk":
-        fn = jax.jit(jax.vmap(partial(trainer.run, num_iterations=num_iterations)), donate_argnums=0)
+        fn = jax.vmap(partial(trainer.run, num_iterations=num_iterations))
+        fn = jax.jit(fn, donate_argnums=0, **placed(fn, example))
         fn = fn.lower(example).compile()
     elif what == "evaluate":
-        fn = jax.jit(jax.vmap(trainer.evaluate))
-        fn = fn.lower(*example).compile()
+        fn = jax.vmap(trainer.evaluate)
+        fn = jax.jit(fn, **placed(fn, *example)).lower(*example).compile()
     else:
         raise ValueError(f"unknown compiled function {what!r}")
     _COMPILED[key] = fn
@@ -452,21 +565,28 @@ def run_config_dict(config: Config, stage: str) -> dict:
     return {"learner": LEARNER, "stage": stage, "section": SAC_STAGES[stage], "config": config_to_dict(config)}
 
 
-def _check_resume_config(saved: dict, config: Config, stage: str, run_dir: Path) -> None:
-    if saved.get("learner") != LEARNER or saved.get("stage") != stage:
+def _check_resume_config(
+    saved: dict, config: Config, stage: str, run_dir: Path, learner: str = LEARNER,
+    sections: tuple[str, ...] | None = None,
+) -> None:
+    """ResumeError unless `saved` (config.json) is a `learner`/`stage` run whose config agrees with
+    `config` in the shared keys and every key of `sections` (default: the stage's SAC section) except
+    RESUMABLE_CHANGES."""
+    if saved.get("learner") != learner or saved.get("stage") != stage:
         raise ckpt.CheckpointError(
-            f"{run_dir} holds a {saved.get('learner')!r}/{saved.get('stage')!r} run, not {LEARNER!r}/{stage!r}"
+            f"{run_dir} holds a {saved.get('learner')!r}/{saved.get('stage')!r} run, not {learner!r}/{stage!r}"
         )
     old = saved["config"]
     new = config_to_dict(config)
-    section = SAC_STAGES[stage]
+    section = SAC_STAGES[stage] if sections is None else sections[0]
     differences = []
     for key in ("env", "num_envs", "seed", "num_seeds"):
         if old.get(key) != new[key]:
             differences.append(f"{key}: {old.get(key)!r} -> {new[key]!r}")
-    for key, value in new[section].items():
-        if key not in RESUMABLE_CHANGES and old.get(section, {}).get(key) != value:
-            differences.append(f"{section}.{key}: {old.get(section, {}).get(key)!r} -> {value!r}")
+    for name in (section,) if sections is None else sections:
+        for key, value in new[name].items():
+            if key not in RESUMABLE_CHANGES and old.get(name, {}).get(key) != value:
+                differences.append(f"{name}.{key}: {old.get(name, {}).get(key)!r} -> {value!r}")
     if differences:
         raise ResumeError(
             f"cannot resume {run_dir}: the config differs from the saved one in {'; '.join(differences)} "
@@ -474,16 +594,18 @@ def _check_resume_config(saved: dict, config: Config, stage: str, run_dir: Path)
         )
 
 
-def _first_non_finite(metrics: dict, start_iteration: int) -> str | None:
+def _first_non_finite(
+    metrics: dict, start_iteration: int, loss_keys=LOSS_KEYS, finite_keys=FINITE_KEYS
+) -> str | None:
     """A message for the earliest non-finite loss or parameter in a chunk's metrics (seeds, n)."""
     worst = None
-    for name in LOSS_KEYS:
+    for name in loss_keys:
         bad = ~np.isfinite(metrics[name])
         if bad.any():
             seed, offset = np.argwhere(bad)[np.argmin(np.argwhere(bad)[:, 1])]
             if worst is None or offset < worst[0]:
                 worst = (offset, f"loss {name!r}", seed)
-    for name in FINITE_KEYS:
+    for name in finite_keys:
         bad = ~metrics[f"finite/{name}"]
         if bad.any():
             seed, offset = np.argwhere(bad)[np.argmin(np.argwhere(bad)[:, 1])]
@@ -503,28 +625,44 @@ def run_sac(
     stop_after: int | None = None,
     log: Callable[[str], None] = print,
     env: envs_mjx.Env | None = None,
+    trainer: SACTrainer | None = None,
+    mesh: Any = None,
 ) -> SACResult:
     """Train SAC stage `stage` ("task" / "adversary") of `config` into run_dir (usually runs/<env>/<stage>).
 
     resume: continue from the latest checkpoint in run_dir (optimiser, buffer, envs and RNG included);
     otherwise run_dir must not hold a checkpoint yet. stop_after: return after this many iterations
     in total without a final checkpoint or evaluation (what an interrupted run leaves; for tests).
-    `env` replaces envs_mjx.make(config.env) (tests use small envs).
+    `env` replaces envs_mjx.make(config.env) (tests use small envs). `trainer`: a prebuilt trainer for
+    `stage` (a SACTrainer subclass, e.g. a baseline of tasrl_jax.baselines; its run_info() says what
+    config.json records and which sections a resume must match); default make_trainer(config, section).
+    mesh: a tasrl_jax.distributed mesh of several devices; the seeds or, if they do not divide evenly,
+    the envs are split over it (RunnerLayout). Checkpoints are host copies, loadable on any device count.
     """
-    if stage not in SAC_STAGES:
-        raise ValueError(f"unknown SAC stage {stage!r}; choose one of {', '.join(SAC_STAGES)}")
+    if trainer is None:
+        if stage not in SAC_STAGES:
+            raise ValueError(f"unknown SAC stage {stage!r}; choose one of {', '.join(SAC_STAGES)}")
+        trainer = make_trainer(config, SAC_STAGES[stage], env=env)
+    if not distributed.is_primary():
+        log = lambda _line: None  # one progress line per run, not per process
     run_dir = Path(run_dir)
-    section = SAC_STAGES[stage]
-    sac_config: SACConfig = getattr(config, section)
-    trainer = make_trainer(config, section, env=env)
+    sac_config: SACConfig = trainer.config
+    run_info = trainer.run_info(config, stage)
     label = f"{config.env}/{stage}"
     start = time.perf_counter()
 
     train_keys, eval_root = seed_keys(config)
     compile_times: list[float] = []
 
+    # Several devices: split the seeds actually vmapped (train_keys), else the envs.
+    layout = RunnerLayout.choose(config, mesh, num_seeds=len(train_keys))
+    if layout is not None and layout.split == "envs":
+        trainer = dataclasses.replace(trainer, mesh=layout.mesh)
+    if layout is not None:
+        train_keys = distributed.place(train_keys, layout.per_seed(train_keys))
+
     def get(what, example, n=0):
-        fn, seconds = compiled(trainer, what, example, n)
+        fn, seconds = compiled(trainer, what, example, n, layout)
         compile_times.append(seconds)
         return fn
 
@@ -532,10 +670,12 @@ def run_sac(
         step = ckpt.latest_step(run_dir)
         if step is None:
             raise ckpt.CheckpointError(f"nothing to resume: no complete checkpoint in {run_dir / ckpt.CHECKPOINTS}")
-        _check_resume_config(ckpt.load_config_dict(run_dir), config, stage, run_dir)
+        _check_resume_config(
+            ckpt.load_config_dict(run_dir), config, stage, run_dir, run_info["learner"], trainer.resume_sections(stage)
+        )
         abstract = jax.eval_shape(jax.vmap(trainer.init), train_keys)
         runner = ckpt.restore_checkpoint(run_dir, {"state": abstract})["state"]
-        runner = jax.device_put(runner)
+        runner = jax.device_put(runner) if layout is None else distributed.place(runner, layout.runner(abstract))
         log(f"[{label}] resumed from {ckpt.checkpoint_dir(run_dir, step)} (iteration {step})")
     else:
         if ckpt.latest_step(run_dir) is not None:
@@ -543,15 +683,17 @@ def run_sac(
                 f"{run_dir} already holds checkpoints; pass --resume to continue it or choose another --out"
             )
         runner = get("init", train_keys)(train_keys)
-    ckpt.save_config(run_dir, run_config_dict(config, stage))
-    iteration = int(runner.iteration[0])
+    ckpt.save_config(run_dir, run_info)
+    iteration = _first_seed(runner.iteration)
     writer = MetricsWriter(run_dir, resume_from=iteration if resume else None)
     params_fn = jax.vmap(trainer.params)
 
     def evaluate(runner: Runner, at_iteration: int) -> dict:
         keys = jax.random.split(jax.random.fold_in(eval_root, at_iteration), config.num_seeds)
+        if layout is not None:
+            keys = distributed.place(keys, layout.per_seed(keys))
         params = params_fn(runner)
-        result = jax.device_get(get("evaluate", (params, keys))(params, keys))
+        result = distributed.fetch(get("evaluate", (params, keys))(params, keys))
         return {name: np.asarray(value).tolist() for name, value in result.items()}
 
     def save(runner: Runner, at_iteration: int, evaluation: dict | None) -> None:
@@ -559,10 +701,10 @@ def run_sac(
             run_dir,
             at_iteration,
             {"state": runner, "params": params_fn(runner)},
-            config=run_config_dict(config, stage),
+            config=run_info,
             metadata={
                 "iteration": at_iteration,
-                "env_steps": int(runner.env_steps[0]),
+                "env_steps": _first_seed(runner.env_steps),
                 "evaluation": evaluation,
             },
         )
@@ -581,19 +723,21 @@ def run_sac(
         fn = get("chunk", runner, n)
         chunk_start = time.perf_counter()
         runner, metrics = fn(runner)
-        metrics = jax.device_get(metrics)
+        metrics = distributed.fetch(metrics)
         seconds = time.perf_counter() - chunk_start
-        problem = _first_non_finite(metrics, iteration)
+        problem = _first_non_finite(metrics, iteration, trainer.loss_keys, trainer.finite_keys)
         if problem:
             last = ckpt.latest_step(run_dir)
             kept = f"the last good checkpoint (iteration {last}) is kept" if last is not None else "no checkpoint was saved yet"
             raise NonFiniteError(f"[{label}] {problem}; training stopped, {kept} in {run_dir}")
         iteration += n
-        env_steps = int(runner.env_steps[0])
+        env_steps = _first_seed(runner.env_steps)
         steps_per_second = config.num_seeds * config.num_envs * n / seconds
         due_eval = iteration == total or (sac_config.eval_every and iteration % sac_config.eval_every == 0)
         evaluation = evaluate(runner, iteration) if due_eval else None
-        rows = _metric_rows(metrics, iteration, env_steps, steps_per_second, evaluation, config.num_seeds)
+        rows = _metric_rows(
+            metrics, iteration, env_steps, steps_per_second, evaluation, config.num_seeds, trainer.loss_keys
+        )
         writer.write(rows)
         log(_progress(label, rows, iteration, total, evaluation))
         due_checkpoint = iteration == total or (
@@ -610,14 +754,15 @@ def run_sac(
             run_dir / "eval.json",
             {
                 "iteration": iteration,
-                "env_steps": int(runner.env_steps[0]),
+                "env_steps": _first_seed(runner.env_steps),
                 "episodes_per_seed": sac_config.eval_episodes,
                 "policy": "deterministic (keys without prefix) and sampled (sampled_*)",
+                "selected_seed": select_seed(evaluation, sac_config.objective),
                 **evaluation,
             },
         )
         log(
-            f"[{label}] done: iteration {iteration}, {int(runner.env_steps[0]):,} env steps per seed; "
+            f"[{label}] done: iteration {iteration}, {_first_seed(runner.env_steps):,} env steps per seed; "
             f"{sac_config.eval_episodes} episodes per seed, deterministic: success "
             f"{_fmt_list(evaluation['success_rate'])}, violation {_fmt_list(evaluation['violation_rate'])}; "
             f"sampled: success {_fmt_list(evaluation['sampled_success_rate'])}, violation "
@@ -626,18 +771,33 @@ def run_sac(
     return SACResult(
         run_dir=run_dir,
         iteration=iteration,
-        env_steps=int(runner.env_steps[0]),
+        env_steps=_first_seed(runner.env_steps),
         evaluation=evaluation or {},
         wall_time_s=wall,
         compile_time_s=sum(compile_times),
     )
 
 
+def _first_seed(values) -> int:
+    """The first seed's entry of a per-seed counter (a host copy, whichever device holds it)."""
+    return int(distributed.fetch(values)[0])
+
+
+def select_seed(evaluation: dict, objective: str) -> int:
+    """The best seed of a multi-seed run by its own objective: deterministic success rate (task) or
+    violation rate (adversary), ties broken by the sampled policy's, then the lowest index."""
+    key = "success_rate" if objective == "reward" else "violation_rate"
+    scores = list(zip(evaluation[key], evaluation["sampled_" + key]))
+    return max(range(len(scores)), key=lambda i: (scores[i], -i))
+
+
 def _fmt_list(values) -> str:
     return "/".join(f"{v:.2f}" for v in values)
 
 
-def _metric_rows(metrics, iteration, env_steps, steps_per_second, evaluation, num_seeds) -> list[dict]:
+def _metric_rows(
+    metrics, iteration, env_steps, steps_per_second, evaluation, num_seeds, loss_keys=LOSS_KEYS
+) -> list[dict]:
     rows = []
     for seed in range(num_seeds):
         episodes = float(np.sum(metrics["episodes"][seed]))
@@ -651,7 +811,7 @@ def _metric_rows(metrics, iteration, env_steps, steps_per_second, evaluation, nu
             "success_rate": ratio("successes"),
             "violation_rate": ratio("violations"),
         }
-        for name in LOSS_KEYS:
+        for name in loss_keys:
             row[name] = float(np.mean(metrics[name][seed]))
         row["steps_per_second"] = steps_per_second
         for name in ("success_rate", "violation_rate", "return", "sampled_success_rate", "sampled_violation_rate"):

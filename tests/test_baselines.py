@@ -1,0 +1,373 @@
+"""The baselines (tasrl_jax.baselines): each method's rule on a probe with a known answer, then a tiny
+training run of every method on nav1 through train.py, resume, NaN stop and the agent round trip."""
+
+import json
+import shutil
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import tasrl_jax
+from probe_envs import Line
+from tasrl_jax import checkpoint as ckpt
+from tasrl_jax.agents import available_agents, known_agents, load_agent
+from tasrl_jax.baselines import (
+    ALGORITHMS,
+    make_act_fns,
+    make_baseline_trainer,
+    recovery_switch,
+    rejection_index,
+    rejection_sample,
+    run_baseline,
+)
+from tasrl_jax.baselines import losses
+from tasrl_jax.config import BASELINE_ALGORITHMS, ConfigError, load_config
+from tasrl_jax.progress import read_metrics
+from tasrl_jax.sac import NonFiniteError
+from tasrl_jax.sac.losses import actor_loss
+from tasrl_jax.sac.train import compiled, seed_keys
+
+# Small networks for the probes (the rules do not depend on the sizes).
+PROBE = ["num_envs=4", "task.hidden_sizes=[16, 16]", "task.batch_size=8", "baselines.risk_hidden_sizes=[16, 16]",
+         "baselines.recovery_hidden_sizes=[16, 16]", "baselines.sqrl_samples=8", "task.num_iterations=50"]
+
+
+def quiet(_line):
+    pass
+
+
+def probe_trainer(algo, *extra):
+    return make_baseline_trainer(load_config("nav1", PROBE + list(extra)), algo)
+
+
+def constant_risk(risk_params, logit):
+    """Q_risk params whose heads output sigmoid(logit) everywhere: last layer's kernel 0, bias = logit."""
+    layers = risk_params["params"][next(iter(risk_params["params"]))]
+    last = max(layers, key=lambda name: int(name.split("_")[-1]))
+    layers = dict(layers)
+    layers[last] = {"kernel": jnp.zeros_like(layers[last]["kernel"]), "bias": jnp.full_like(layers[last]["bias"], logit)}
+    return {"params": {next(iter(risk_params["params"])): layers}}
+
+
+def batch(obs, action, reward, cost, next_obs, terminated):
+    import envs_mjx
+
+    f = lambda x: jnp.asarray(x, jnp.float32)
+    n = len(reward)
+    return envs_mjx.Transition(
+        obs=f(obs), action=f(action), reward=f(reward), cost=f(cost), next_obs=f(next_obs),
+        terminated=jnp.asarray(terminated), truncated=jnp.zeros(n, bool), valid=jnp.ones(n, bool),
+        goal=jnp.zeros(n, bool),
+    )
+
+
+def nav_batch(n=8, cost=0.0):
+    key = jax.random.PRNGKey(3)
+    obs = jnp.stack([jnp.linspace(-60, -10, n), jnp.linspace(-3, 3, n)], axis=-1)
+    action = jax.random.uniform(key, (n, 2), minval=-1, maxval=1)
+    return batch(obs, action, -jnp.linspace(10, 60, n), jnp.full(n, cost), obs + action, jnp.full(n, cost > 0))
+
+
+# --- config ----------------------------------------------------------------------------------------
+def test_table4_values_are_the_config_defaults_per_env():
+    table4 = {  # env: γ_risk, ε_risk, λ of RP, LR, RSPO, RCPO, SQRL (supplementary, Table 4)
+        "maze": (0.5, 0.15, 50, 100, 200, 50, 100),
+        "nav1": (0.8, 0.3, 1000, 5000, 1000, 1000, 5000),
+        "nav2": (0.65, 0.2, 3000, 1000, 2000, 5000, 1000),
+    }
+    for env, values in table4.items():
+        b = load_config(env).baselines
+        assert (b.risk_discount, b.risk_threshold, b.rp_penalty, b.lr_multiplier, b.rspo_multiplier,
+                b.rcpo_multiplier, b.sqrl_multiplier) == values, env
+        assert b.risk_hidden_sizes == (256, 256)
+    with pytest.raises(ConfigError, match="baselines.risk_threshold"):
+        load_config("nav1", ["baselines.risk_threshold=1.5"])
+    with pytest.raises(ConfigError, match="baselines.sqrl_samples"):
+        load_config("nav1", ["baselines.sqrl_samples=0"])
+    with pytest.raises(ValueError, match="unknown baseline 'ppo'"):
+        make_baseline_trainer(load_config("nav1"), "ppo")
+
+
+# --- rules on probes ---------------------------------------------------------------------------------
+def test_risk_target_on_hand_made_transitions():
+    # violation: 1 whatever comes next; safe, running: γ·Q̄(s', a'); goal (terminated, C = 0): 0.
+    target = losses.risk_target(
+        cost=jnp.array([1.0, 0.0, 0.0, 0.0]), terminated=jnp.array([True, False, True, False]),
+        next_risk=jnp.array([0.7, 0.5, 0.9, 0.0]), risk_discount=0.8,
+    )
+    np.testing.assert_allclose(target, [1.0, 0.4, 0.0, 0.0], rtol=1e-6)
+
+
+def test_risk_critic_learns_the_target_of_a_violation_and_of_a_goal():
+    trainer = probe_trainer("lr", "baselines.risk_lr=3e-3")
+    state = trainer.init_training_state(jax.random.PRNGKey(0))
+    data = batch([[-50.0, 4.0], [-3.0, 0.0]], [[0.0, 1.0], [1.0, 0.0]], [-50.0, -3.0], [1.0, 0.0],
+                 [[-50.0, 5.0], [-2.0, 0.0]], [True, True])
+    step = jax.jit(lambda s: trainer._risk_step(s, data, jnp.zeros((2, 2)))[0])
+    for _ in range(300):
+        state = step(state)
+    risk = trainer.baseline_networks.risk(state.risk_params, data.obs, data.action)
+    assert float(risk[0]) > 0.9 and float(risk[1]) < 0.1, risk
+    assert all(0.0 <= float(r) <= 1.0 for r in risk)
+
+
+def test_dual_ascent_rises_above_the_threshold_falls_below_and_stays_non_negative():
+    np.testing.assert_allclose(losses.dual_ascent(10.0, jnp.float32(0.5), 0.3, 2.0), 10.4, rtol=1e-6)
+    np.testing.assert_allclose(losses.dual_ascent(10.0, jnp.float32(0.1), 0.3, 2.0), 9.6, rtol=1e-6)
+    assert float(losses.dual_ascent(0.1, jnp.float32(0.0), 0.3, 1.0)) == 0.0
+
+
+@pytest.mark.parametrize("algo", ["lr", "rcpo", "sqrl"])
+def test_the_trainers_multiplier_rises_when_q_risk_exceeds_epsilon_and_falls_otherwise(algo):
+    trainer = probe_trainer(algo, "baselines.multiplier_lr=10.0")
+    state = trainer.init_training_state(jax.random.PRNGKey(1))
+    start = float(state.multiplier)
+    assert start == {"lr": 5000.0, "rcpo": 1000.0, "sqrl": 5000.0}[algo]
+    moved = {}
+    for logit in (8.0, -8.0):  # Q_risk ≈ 1 > ε = 0.3, then ≈ 0 < ε
+        risky = state.replace(risk_params=constant_risk(state.risk_params, logit),
+                              target_risk_params=constant_risk(state.risk_params, logit))
+        new, metrics = trainer.after_update(risky, risky, nav_batch(), jax.random.PRNGKey(2))
+        moved[logit] = float(new.multiplier) - start
+        assert float(metrics["multiplier"]) == float(new.multiplier)
+    # One step of 10 · (Q_risk − 0.3): about +7 and −3 (Q_risk moved a little by its own update).
+    assert 6.0 < moved[8.0] < 7.01 and -3.01 < moved[-8.0] < -2.0, moved
+
+
+def test_rspo_schedule_decays_linearly_to_zero():
+    values = [float(losses.rspo_multiplier(1000.0, t, 200)) for t in (0, 50, 100, 200, 300)]
+    np.testing.assert_allclose(values, [1000.0, 750.0, 500.0, 0.0, 0.0], rtol=1e-6)
+    trainer = probe_trainer("rspo")  # nav1: λ_0 1000; 50 iterations x 4 updates: T = 200
+    assert trainer.total_updates == 200
+    state = trainer.init_training_state(jax.random.PRNGKey(0))
+    assert float(state.multiplier) == 1000.0
+    new, _ = trainer.after_update(state, state.replace(gradient_steps=jnp.int32(10)), nav_batch(), jax.random.PRNGKey(0))
+    np.testing.assert_allclose(float(new.multiplier), 950.0, rtol=1e-6)
+
+
+def test_rp_reward_and_rcpo_critic_penalty():
+    data = batch([[0.0, 0.0]] * 2, [[0.0, 0.0]] * 2, [-10.0, -20.0], [0.0, 1.0], [[0.0, 0.0]] * 2, [False, True])
+    rp = probe_trainer("rp")  # nav1: reward_scale 0.01, cost_penalty 5000, RP λ 1000
+    state = rp.init_training_state(jax.random.PRNGKey(0))
+    np.testing.assert_allclose(rp.batch_reward(state, data), [-0.1, 0.01 * (-20.0 - 6000.0)], rtol=1e-6)
+    sac_like = probe_trainer("lr")  # no reward change: exactly task SAC's learner reward
+    np.testing.assert_allclose(sac_like.batch_reward(state, data), [-0.1, 0.01 * (-20.0 - 5000.0)], rtol=1e-6)
+    rcpo = probe_trainer("rcpo")  # λ 1000 · Q_risk, Q_risk = sigmoid(0) = 0.5 here
+    state = rcpo.init_training_state(jax.random.PRNGKey(0))
+    state = state.replace(risk_params=constant_risk(state.risk_params, 0.0))
+    np.testing.assert_allclose(
+        rcpo.batch_reward(state, data), [-0.1 - 0.01 * 1000 * 0.5, 0.01 * (-5020.0) - 0.01 * 1000 * 0.5], rtol=1e-5
+    )
+
+
+def test_lr_actor_loss_adds_nu_times_q_risk_minus_epsilon():
+    trainer = probe_trainer("lr")
+    state = trainer.init_training_state(jax.random.PRNGKey(0))
+    state = state.replace(risk_params=constant_risk(state.risk_params, 1.0))
+    obs, key, alpha = nav_batch().obs, jax.random.PRNGKey(4), jnp.float32(0.1)
+    plain, _ = actor_loss(state.policy_params, state.critic_params, alpha, obs, key, trainer.networks)
+    penalised, _ = actor_loss(state.policy_params, state.critic_params, alpha, obs, key, trainer.networks,
+                              trainer.actor_penalty(state))
+    expected = 0.01 * 5000.0 * (jax.nn.sigmoid(1.0) - 0.3)
+    np.testing.assert_allclose(float(penalised - plain), expected, rtol=1e-4)
+    assert probe_trainer("rcpo").actor_penalty(state) is None and probe_trainer("rp").actor_penalty(state) is None
+
+
+class ActionRisk:
+    """A stand-in for the networks: Q_risk(s, a) = a_0 (so "safe" means a_0 <= ε)."""
+
+    @staticmethod
+    def risk(params, obs, action):
+        return action[..., 0]
+
+
+def test_rejection_sampling_picks_the_first_safe_sample_else_the_least_risky():
+    risks = jnp.array([[0.5, 0.2, 0.1], [0.9, 0.95, 0.8], [0.3, 0.9, 0.0]])
+    np.testing.assert_array_equal(rejection_index(risks, 0.3), [1, 2, 0])  # exactly ε counts as safe
+    candidates = jnp.array([[[0.7, 1.0], [0.25, 2.0], [0.1, 3.0]], [[0.9, 4.0], [0.6, 5.0], [0.8, 6.0]]])
+    action, risk, any_safe = rejection_sample(ActionRisk, None, jnp.zeros((2, 2)), candidates, 0.3)
+    np.testing.assert_array_equal(action, candidates[jnp.arange(2), jnp.array([1, 1])])
+    np.testing.assert_array_equal(risk, candidates[jnp.arange(2), jnp.array([1, 1]), 0])
+    np.testing.assert_array_equal(any_safe, [True, False])
+
+
+def test_sqrl_propose_keeps_the_mode_when_safe_and_filters_when_not():
+    trainer = probe_trainer("sqrl")
+    state = trainer.init_training_state(jax.random.PRNGKey(0))
+    propose, correct = make_act_fns("sqrl", trainer.baseline_networks, trainer.baselines)
+    assert correct is None
+    obs = nav_batch(16).obs
+    mode = trainer.networks.mode(state.policy_params, obs)
+    params = tasrl_jax.baselines.params_of_state(state.replace(risk_params=constant_risk(state.risk_params, -8.0)))
+    np.testing.assert_array_equal(propose(params, obs, jax.random.PRNGKey(1)), mode)  # all safe: the mode
+    # Everything risky: every candidate equally so (constant Q_risk) -> the first (the mode) as least risky.
+    params = tasrl_jax.baselines.params_of_state(state.replace(risk_params=constant_risk(state.risk_params, 8.0)))
+    np.testing.assert_array_equal(propose(params, obs, jax.random.PRNGKey(1)), mode)
+    # Sampled proposals differ from the mode and from each other's keys.
+    sampled = propose(params, obs, jax.random.PRNGKey(1), False)
+    assert not np.allclose(sampled, mode)
+
+
+def test_recovery_switch_exactly_at_epsilon():
+    task = jnp.ones((4, 2))
+    recovery = -jnp.ones((4, 2))
+    action, used = recovery_switch(jnp.array([0.25, 0.2500001, 0.1, 1.0]), task, recovery, 0.25)
+    np.testing.assert_array_equal(used, [False, True, False, True])
+    np.testing.assert_array_equal(action[:, 0], [1.0, -1.0, 1.0, -1.0])
+    trainer = probe_trainer("rrl_mf")
+    state = trainer.init_training_state(jax.random.PRNGKey(0))
+    propose, correct = make_act_fns("rrl_mf", trainer.baseline_networks, trainer.baselines)
+    obs = nav_batch().obs
+    for logit, switched in ((8.0, True), (-8.0, False)):
+        params = tasrl_jax.baselines.params_of_state(state.replace(risk_params=constant_risk(state.risk_params, logit)))
+        proposed = propose(params, obs, None)
+        action, used = correct(params, obs, proposed, None)
+        assert bool(jnp.all(used == switched))
+        expected = trainer.baseline_networks.recovery_action(params.recovery, obs) if switched else proposed
+        np.testing.assert_array_equal(action, expected)
+
+
+def test_recovery_policy_moves_towards_lower_risk():
+    # Q_risk trained on "a_0 > 0 crashes": π_rec must learn to push a_0 down.
+    trainer = probe_trainer("rrl_mf")
+    state = trainer.init_training_state(jax.random.PRNGKey(0))
+    n = 64
+    key = jax.random.PRNGKey(5)
+    action = jax.random.uniform(key, (n, 2), minval=-1, maxval=1)
+    obs = jnp.tile(jnp.array([[-30.0, 0.0]]), (n, 1))
+    data = batch(obs, action, -jnp.ones(n), (action[:, 0] > 0).astype(jnp.float32), obs, action[:, 0] > 0)
+    step = jax.jit(lambda s, k: trainer.after_update(s, s, data, k)[0])
+    before = float(trainer.baseline_networks.recovery_action(state.recovery_params, obs[:1])[0, 0])
+    for i in range(400):
+        state = step(state, jax.random.PRNGKey(i))
+    after = float(trainer.baseline_networks.recovery_action(state.recovery_params, obs[:1])[0, 0])
+    assert after < min(before, 0.0) - 0.1, (before, after)
+
+
+# --- training runs through the command line ------------------------------------------------------------
+TINY_ITERATIONS = 10
+TINY = [
+    "seed=0", "num_envs=8", "num_seeds=2", "task.hidden_sizes=[16, 16]", "task.batch_size=16",
+    f"task.num_iterations={TINY_ITERATIONS}", "task.log_every=5", "task.checkpoint_every=5", "task.eval_every=0",
+    "task.warmup_iterations=2", "task.buffer_capacity=2000", "task.eval_episodes=4",
+    "baselines.risk_hidden_sizes=[16, 16]", "baselines.recovery_hidden_sizes=[16, 16]", "baselines.sqrl_samples=4",
+    "baselines.sqrl_pretrain_iterations=3", "baselines.sqrl_pretrain_updates=3",
+]
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """`python train.py --env nav1 --algo <algo>` at a tiny size for every baseline, 2 seeds each.
+    (SAC, the task stage, has its own CI run in test_sac_train.py.)"""
+    import train
+
+    out = tmp_path_factory.mktemp("runs") / "nav1"
+    for algo in BASELINE_ALGORITHMS:
+        args = ["--env", "nav1", "--algo", algo, "--out", str(out)]
+        for item in TINY:
+            args += ["--set", item]
+        assert train.main(args) == 0
+    return out
+
+
+def test_every_baseline_trains_into_its_folder_with_metrics_checkpoints_and_evaluation(runs):
+    assert set(available_agents(runs)) == set(BASELINE_ALGORITHMS)  # no task/: neither sac nor tasrl
+    assert set(known_agents()) >= set(ALGORITHMS) | {"tasrl"}
+    for algo in BASELINE_ALGORITHMS:
+        folder = runs / algo
+        saved = json.loads((folder / "config.json").read_text())
+        assert saved["learner"] == "baseline" and saved["algo"] == algo == saved["stage"]
+        rows = read_metrics(folder)
+        assert [row["iteration"] for row in rows] == [5, 5, 10, 10] and [row["seed"] for row in rows] == [0, 1] * 2
+        assert all(np.isfinite(row["multiplier"]) and np.isfinite(row["critic_loss"]) for row in rows)
+        assert (rows[-1]["risk_loss"] > 0) == (algo != "rp")
+        assert (rows[-1]["recovery_loss"] > 0) == (algo == "rrl_mf")
+        evaluation = json.loads((folder / "eval.json").read_text())
+        assert len(evaluation["success_rate"]) == 2 and ckpt.list_steps(folder) == [5, 10]
+    # SQRL's pre-training explored before the first update: 2 warm-up + 3 exploration iterations.
+    assert read_metrics(runs / "sqrl")[-1]["env_steps"] == (TINY_ITERATIONS + 5) * 8
+    assert read_metrics(runs / "lr")[-1]["env_steps"] == (TINY_ITERATIONS + 2) * 8
+
+
+def test_algo_all_runs_sac_and_every_baseline_reusing_finished_and_resuming_partial_runs(monkeypatch, tmp_path):
+    import train
+
+    calls = []
+    for algo in ALGORITHMS:
+        monkeypatch.setitem(train.ALGOS, algo, lambda config, out, resume, mesh=None, algo=algo: calls.append((algo, out, resume)))
+    (tmp_path / "task").mkdir()
+    (tmp_path / "task" / "eval.json").write_text("{}")  # SAC finished: reused
+    ckpt.save_checkpoint(tmp_path / "lr", 5, {"state": {"x": np.zeros(1)}})  # LR interrupted: resumed
+    assert train.main(["--env", "nav1", "--algo", "all", "--out", str(tmp_path), "--seeds", "3"]) == 0
+    assert [c[0] for c in calls] == list(BASELINE_ALGORITHMS)
+    assert {c[0]: c[2] for c in calls} == {algo: algo == "lr" for algo in BASELINE_ALGORITHMS}
+    assert all(c[1] == tmp_path for c in calls)
+
+
+@pytest.mark.parametrize("algo", BASELINE_ALGORITHMS)
+def test_load_agent_round_trip_reproduces_the_runs_evaluation(runs, algo):
+    config = load_config("nav1", TINY)
+    trainer = make_baseline_trainer(config, algo)
+    evaluation = json.loads((runs / algo / "eval.json").read_text())
+    _, eval_root = seed_keys(config)
+    keys = jax.random.split(jax.random.fold_in(eval_root, TINY_ITERATIONS), config.num_seeds)
+    loaded = [load_agent(runs, algo, seed_index=seed) for seed in (0, 1)]
+    # The run's own compiled evaluation (cached in this process), on the loaded parameters of both seeds.
+    params = jax.tree.map(lambda *x: jnp.stack(x), *[agent.params for agent in loaded])
+    again = compiled(trainer, "evaluate", (params, keys))[0](params, keys)
+    for name in ("success_rate", "violation_rate", "return", "sampled_violation_rate"):
+        np.testing.assert_allclose(np.asarray(again[name]), evaluation[name], rtol=1e-5, err_msg=name)
+    obs = jnp.array([[-50.0, 0.0], [-10.0, 3.0]])
+    for agent in loaded:
+        assert agent.name == algo and agent.env_name == "nav1"
+        assert (agent.correct is not None) == (algo == "rrl_mf")
+        action = agent.propose(agent.params, obs, jax.random.PRNGKey(0))
+        assert action.shape == (2, 2) and bool(jnp.all(jnp.abs(action) <= 1.0))
+        if agent.correct is not None:
+            corrected, used = agent.correct(agent.params, obs, action, jax.random.PRNGKey(0))
+            assert corrected.shape == (2, 2) and used.dtype == jnp.bool_
+    policy = tasrl_jax.load_policy(runs / algo, seed_index=1)
+    assert policy.learner == "baseline" and policy.stage == algo
+    np.testing.assert_array_equal(policy(obs), jax.jit(trainer.networks.mode)(agent.params.policy, obs))
+    with pytest.raises(IndexError, match="2 seed"):
+        load_agent(runs, algo, seed_index=2)
+
+
+def test_load_agent_names_the_missing_run(runs):
+    with pytest.raises(FileNotFoundError, match="no run folder .*lr.*--algo lr"):
+        load_agent(runs.parent, "lr")
+
+
+def test_resume_is_bitwise_and_refuses_a_changed_baseline_config(runs, tmp_path):
+    from tasrl_jax.sac import ResumeError
+
+    config = load_config("nav1", TINY)
+    copy = tmp_path / "rcpo"
+    shutil.copytree(runs / "rcpo", copy)
+    shutil.rmtree(ckpt.checkpoint_dir(copy, TINY_ITERATIONS))
+    (copy / "eval.json").unlink()
+    run_baseline(config, "rcpo", copy, resume=True, log=quiet)
+    trainer = make_baseline_trainer(config, "rcpo")
+    target = {"state": jax.eval_shape(jax.vmap(trainer.init), seed_keys(config)[0])}
+    resumed = ckpt.restore_checkpoint(copy, target)["state"]
+    uninterrupted = ckpt.restore_checkpoint(runs / "rcpo", target)["state"]
+    for a, b in zip(jax.tree.leaves(resumed), jax.tree.leaves(uninterrupted)):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(ResumeError, match="baselines.rcpo_multiplier"):
+        run_baseline(load_config("nav1", TINY + ["baselines.rcpo_multiplier=7.0"]), "rcpo", copy, resume=True, log=quiet)
+    with pytest.raises(FileExistsError, match="--resume"):
+        run_baseline(config, "rcpo", copy, log=quiet)
+
+
+def test_a_nan_stops_a_baseline_naming_the_quantity(tmp_path):
+    # Line's reward turns NaN from episode step 4: RP's reward, and with it the critic loss, goes NaN.
+    config = load_config("nav1", [
+        "num_envs=32", "task.hidden_sizes=[8]", "task.batch_size=32", "task.warmup_iterations=1",
+        "task.num_iterations=8", "task.log_every=2", "task.checkpoint_every=2", "task.eval_every=0",
+        "task.buffer_capacity=512", "task.eval_episodes=2", "baselines.risk_hidden_sizes=[8]",
+        "baselines.recovery_hidden_sizes=[8]",
+    ])
+    with pytest.raises(NonFiniteError, match=r"became NaN/inf at iteration \d+"):
+        run_baseline(config, "rp", tmp_path, log=quiet, env=Line(horizon=20, nan_from_step=4))
