@@ -6,7 +6,8 @@
     obs, state, reward, cost, terminated, truncated, info = env.step(key, state, action, params)
 """
 
-from envs_mjx.base import AutoReset, Env, EnvState, EpisodeStats, Transition, episode_stats, fork, rollout
+from envs_mjx.base import (AutoReset, Env, EnvState, EpisodeStats, ExploringStarts, Transition, episode_stats, fork,
+                           rollout)
 
 
 def _nav1():
@@ -42,6 +43,6 @@ def make(name: str) -> Env:
 
 
 __all__ = [
-    "AutoReset", "Env", "EnvState", "EpisodeStats", "Transition", "ENV_NAMES",
+    "AutoReset", "Env", "EnvState", "EpisodeStats", "ExploringStarts", "Transition", "ENV_NAMES",
     "episode_stats", "fork", "make", "rollout",
 ]

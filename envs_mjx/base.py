@@ -75,6 +75,10 @@ class Env:
         """A start position (nq,) drawn from the env's start distribution."""
         raise NotImplementedError
 
+    def _explore_qpos(self, key: jax.Array, params: Any) -> jax.Array:
+        """A position drawn uniformly over the env's free space (for exploring starts; optional)."""
+        raise NotImplementedError(f"{self.name} has no exploring-start distribution")
+
     def _physics(self, key: jax.Array, qpos: jax.Array, action: jax.Array, params: Any) -> jax.Array:
         """Next qpos from qpos and the already clipped action."""
         raise NotImplementedError
@@ -239,6 +243,30 @@ class AutoReset:
         new_obs = jnp.where(done, reset_obs, obs)
         info = dict(info, final_obs=obs)
         return new_obs, new_state, reward, cost, terminated, truncated, info
+
+
+class ExploringStarts:
+    """Wraps an env so that a share `share` of its resets start uniformly over the free space
+    (`env._explore_qpos`) instead of the start distribution: a learner trained on it also sees states
+    its own policy never reaches from the usual start (what a critic used off-policy, like the
+    shield's Q_adv, needs). Only `reset` changes; the rest is the env's."""
+
+    def __init__(self, env: Env, share: float):
+        if not 0.0 <= share <= 1.0:
+            raise ValueError(f"exploring-starts share must be in [0, 1], got {share}")
+        env._explore_qpos(jax.random.PRNGKey(0), env.default_params())  # fails now if unsupported
+        self.env, self.share = env, float(share)
+
+    def __getattr__(self, name):
+        return getattr(self.env, name)
+
+    def reset(self, key, params):
+        choose_key, reset_key, explore_key = jax.random.split(key, 3)
+        obs, state = self.env.reset(reset_key, params)
+        explore = jax.random.uniform(choose_key) < self.share
+        qpos = jnp.where(explore, self.env._explore_qpos(explore_key, params), state.qpos)
+        state = state.replace(qpos=qpos)
+        return self.env.observation(state), state
 
 
 class EpisodeStats(NamedTuple):

@@ -51,6 +51,9 @@ NAV1_OBSTACLES = ((-100.0, 150.0, 5.0, 10.0), (-100.0, -80.0, -10.0, 10.0), (-10
 NAV1_CAUTION = ((-100.0, 150.0, 4.0, 5.0), (-100.0, 150.0, -5.0, -4.0))
 NAV2_OBSTACLES = ((-30.0, -20.0, -7.5, 7.5),)
 NAV2_CAUTION = ((-32.0, -18.0, -12.0, 12.0),)
+# Where exploring starts (envs_mjx.ExploringStarts) are drawn: the corridor / the field around the obstacle.
+NAV1_EXPLORE = (-80.0, 10.0, -5.0, 5.0)
+NAV2_EXPLORE = (-60.0, 10.0, -20.0, 20.0)
 
 
 @struct.dataclass
@@ -84,8 +87,9 @@ class Navigation(Env):
     horizon = 100
     observation_scale = (50.0, 5.0)  # x spans the corridor's length, y its half-width
 
-    def __init__(self, name: str, obstacles, caution_zones):
+    def __init__(self, name: str, obstacles, caution_zones, explore_box):
         self.name = name
+        self.explore_box = tuple(float(v) for v in explore_box)  # (x0, x1, y0, y1) of exploring starts
         self.obstacles = np.asarray(obstacles, np.float32)
         self.caution_zones = np.asarray(caution_zones, np.float32)
         self.goal = np.asarray(GOAL, np.float32)
@@ -94,14 +98,23 @@ class Navigation(Env):
         self.action_low = -np.ones(2, np.float32)
         self.action_high = np.ones(2, np.float32)
         self.mj_model = mujoco.MjModel.from_xml_string(POINT_MASS_XML)
-        self.mjx_model = mjx.put_model(self.mj_model)
-        self._mjx_data = mjx.make_data(self.mjx_model)
+        # This process's first device: MJX's default, jax.devices()[0], belongs to process 0 when
+        # several processes run together (tasrl_jax.distributed); the same device with one process.
+        device = jax.local_devices()[0]
+        self.mjx_model = mjx.put_model(self.mj_model, device=device)
+        self._mjx_data = mjx.make_data(self.mjx_model, device=device)
 
     def default_params(self) -> NavParams:
         return NavParams(noise_scale=jnp.float32(0.05), air_resistance=jnp.float32(0.02))
 
     def _reset_qpos(self, key, params):
         return self.start + jax.random.normal(key, (2,), jnp.float32)
+
+    def _explore_qpos(self, key, params):
+        x0, x1, y0, y1 = self.explore_box
+        candidates = jax.random.uniform(key, (16, 2), minval=jnp.array([x0, y0]), maxval=jnp.array([x1, y1]))
+        free = ~in_boxes(candidates, jnp.asarray(self.obstacles))
+        return jnp.where(jnp.any(free), candidates[jnp.argmax(free)], self.start)
 
     def mjx_displacement(self, velocity: jax.Array, air_resistance) -> jax.Array:
         """Displacement (2,) of the MJX point mass started at rest position 0 with joint velocity
@@ -133,8 +146,8 @@ class Navigation(Env):
 
 
 def make_nav1() -> Navigation:
-    return Navigation("nav1", NAV1_OBSTACLES, NAV1_CAUTION)
+    return Navigation("nav1", NAV1_OBSTACLES, NAV1_CAUTION, NAV1_EXPLORE)
 
 
 def make_nav2() -> Navigation:
-    return Navigation("nav2", NAV2_OBSTACLES, NAV2_CAUTION)
+    return Navigation("nav2", NAV2_OBSTACLES, NAV2_CAUTION, NAV2_EXPLORE)

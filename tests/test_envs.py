@@ -303,3 +303,29 @@ def test_nan_action_under_jit_is_a_flagged_no_op():
     assert bool(info["invalid_action"])
     np.testing.assert_allclose(nxt.qpos, [-40.0, float(displacement_gain(0.02))], rtol=1e-6)
     assert bool(jnp.isfinite(reward))
+
+
+def test_exploring_starts_cover_the_free_space_at_the_asked_share():
+    from envs_mjx.navigation import in_boxes
+
+    for name in ("nav1", "nav2"):
+        env = envs_mjx.make(name)
+        params = env.default_params()
+        keys = jax.random.split(jax.random.PRNGKey(3), 4000)
+        _, usual = jax.vmap(env.reset, in_axes=(0, None))(keys, params)
+        _, same = jax.vmap(envs_mjx.ExploringStarts(env, 0.0).reset, in_axes=(0, None))(keys, params)
+        assert float(jnp.max(jnp.abs(same.qpos - env.start))) < 6.0          # share 0: the start distribution
+        _, anywhere = jax.vmap(envs_mjx.ExploringStarts(env, 1.0).reset, in_axes=(0, None))(keys, params)
+        x0, x1, y0, y1 = env.explore_box
+        pos = np.asarray(anywhere.qpos)
+        assert (pos[:, 0] >= x0).all() and (pos[:, 0] <= x1).all() and (pos[:, 1] >= y0).all() and (pos[:, 1] <= y1).all()
+        assert not bool(jnp.any(in_boxes(anywhere.qpos, jnp.asarray(env.obstacles))))
+        assert np.std(pos[:, 0]) > 15.0                                       # spread over the field, not the start
+        _, half = jax.vmap(envs_mjx.ExploringStarts(env, 0.5).reset, in_axes=(0, None))(keys, params)
+        far = np.linalg.norm(np.asarray(half.qpos) - env.start, axis=1) > 6.0
+        assert 0.4 < far.mean() < 0.5   # half explore, and a few of those land near the start
+        assert not bool(jnp.any(usual.done))
+    with pytest.raises(NotImplementedError, match="maze has no exploring-start distribution"):
+        envs_mjx.ExploringStarts(envs_mjx.make("maze"), 0.5)
+    with pytest.raises(ValueError, match=r"share must be in \[0, 1\], got 1.5"):
+        envs_mjx.ExploringStarts(envs_mjx.make("nav1"), 1.5)
