@@ -46,6 +46,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="also draw N episodes of π_task alone and shielded, unperturbed and perturbed")
     parser.add_argument("--render-mode", default="aaa", choices=MODES, help="perturbation in the pictures")
     parser.add_argument("--render-rate", type=float, default=0.5, help="its rate (default 0.5)")
+    from tasrl_jax import distributed
+
+    distributed.add_device_arguments(parser)  # --devices N splits each grid point's episodes
     return parser
 
 
@@ -60,20 +63,27 @@ def main(argv: list[str] | None = None) -> int:
     if args.episodes < 1:
         parser.error(f"--episodes must be >= 1, got {args.episodes}")
 
+    from tasrl_jax import distributed
     from tasrl_jax.checkpoint import CheckpointError
     from tasrl_jax.reports import write_behaviour_pictures, write_results
     from tasrl_jax.sweeps import run_sweep
 
+    try:
+        mesh = distributed.setup_devices(args)
+    except distributed.DeviceError as error:
+        parser.error(str(error))
     places = ("policy", "actuator") if args.perturb_at == "both" else (args.perturb_at,)
     try:
         for env_name in envs:
             if args.sweep:
                 result = run_sweep(args.sweep, env_name, args.runs, args.algos, args.modes, args.rates,
-                                   args.factors, args.thresholds, places, args.episodes, args.seed)
+                                   args.factors, args.thresholds, places, args.episodes, args.seed, mesh=mesh)
+                if not distributed.is_primary():
+                    continue  # one process writes the files
                 paths = write_results(result, args.out)
                 print(f"[{env_name}/{args.sweep}] wrote " + ", ".join(str(p) for p in paths.values()))
                 print(paths["md"].read_text())
-            if args.render:
+            if args.render and distributed.is_primary():
                 written = write_behaviour_pictures(*_render_cases(env_name, args))
                 print(f"[{env_name}/render] wrote " + ", ".join(str(p) for p in written))
     except (FileNotFoundError, ValueError, CheckpointError) as error:

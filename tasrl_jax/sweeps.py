@@ -4,8 +4,8 @@
     metrics = study(agent.params, adversary.params, env_params, kind, rate, key)   # scalars
 
 `make_grid_runner` vmaps that study over a flat list of grid points — perturbation kind × rate ×
-dynamics factor (× threshold for TAS-RL) — so a whole sweep compiles once, whatever its size
-(`trace_count` counts the traces, for the test that proves it).
+dynamics factor (× threshold for TAS-RL) — inside one jit, so a whole sweep compiles once, whatever
+its size (`trace_count` counts the traces, for the test that proves it).
 
 Per grid point: `episodes` episodes from the env's start distribution, each run to its end or the
 horizon with finished envs masked; at every step the agent proposes an action, the perturbation acts
@@ -22,6 +22,7 @@ agent's steps where its correction took over (NaN for agents without one), lengt
 
 from __future__ import annotations
 
+from functools import partial
 from typing import Any, Callable, Sequence
 
 import jax
@@ -29,14 +30,15 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs_mjx
+from tasrl_jax import distributed
 from tasrl_jax.agents import Agent
-from tasrl_jax.perturb import MODES, mode_index, perturb_by_index
+from tasrl_jax.perturb import AAA, MODES, RANDOM, mode_index, perturb_by_index
 
 PLACES = ("policy", "actuator")
 METRICS = ("violations", "success", "return", "shield_rate", "length")
 DEFAULT_RATES = (0.0, 0.25, 0.5, 0.75, 1.0)
 DEFAULT_FACTORS = (1.0, 2.0, 4.0, 6.0, 8.0, 10.0)  # Table 5 (1 = the training dynamics)
-trace_count = {"study": 0}
+trace_count = {"grid": 0, "study": 0}
 
 
 def scaled_params(env: envs_mjx.Env, factor) -> Any:
@@ -63,8 +65,13 @@ def make_actor(env: envs_mjx.Env, agent: Agent, adversary, place: str = "policy"
     def act(agent_params, adversary_params, obs, kind, rate, key):
         keys = jax.random.split(key, 5)
         proposed = agent.propose(agent_params, obs, keys[0])
-        adversary_action = adversary.apply_fn(adversary_params, obs, keys[1])
-        random_action = env.sample_action(keys[2], obs.shape[:1])
+        # With a static kind (a Python int, as run_grid passes it) only the replacement it needs is
+        # computed: π_adv's forward pass is skipped for random and additive points.
+        static = isinstance(kind, int)
+        zeros = jnp.zeros_like(proposed)
+        adversary_action = (adversary.apply_fn(adversary_params, obs, keys[1])
+                            if not static or kind == AAA else zeros)
+        random_action = env.sample_action(keys[2], obs.shape[:1]) if not static or kind == RANDOM else zeros
 
         def disturb(action):
             return perturb_by_index(keys[3], kind, rate, action, random_action, adversary_action, low, high)
@@ -82,10 +89,14 @@ def _start(env, key, episodes, env_params):
 
 
 def make_study(env: envs_mjx.Env, agent: Agent, adversary, place: str = "policy", episodes: int = 100,
-               steps: int | None = None) -> Callable:
-    """study(agent_params, adversary_params, env_params, kind, rate, key) -> {metric: scalar}, pure."""
+               steps: int | None = None, mesh: Any = None) -> Callable:
+    """study(agent_params, adversary_params, env_params, kind, rate, key) -> {metric: scalar}, pure.
+
+    mesh (tasrl_jax.distributed): the episodes are split over its devices; their count must divide
+    evenly (a clear DeviceError otherwise), and the numbers equal the single-device ones."""
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
+    distributed.check_divisible(episodes, mesh, "--episodes")
     steps = steps or env.horizon
     act = make_actor(env, agent, adversary, place)
     has_correction = agent.correct is not None
@@ -97,6 +108,7 @@ def make_study(env: envs_mjx.Env, agent: Agent, adversary, place: str = "policy"
 
         def one_step(carry, step_key):
             state, totals = carry
+            state = distributed.constrain(state, mesh)
             act_key, env_key = jax.random.split(step_key)
             obs = jax.vmap(env.observation)(state)
             action, used = act(agent_params, adversary_params, obs, kind, rate, act_key)
@@ -115,7 +127,8 @@ def make_study(env: envs_mjx.Env, agent: Agent, adversary, place: str = "policy"
         zeros_b = jnp.zeros((episodes,), bool)
         zeros_i = jnp.zeros((episodes,), jnp.int32)
         totals = {"return": zeros_f, "violation": zeros_b, "goal": zeros_b, "used": zeros_i, "length": zeros_i}
-        state = _start(env, reset_key, episodes, env_params)
+        state = distributed.constrain(_start(env, reset_key, episodes, env_params), mesh)
+        totals = distributed.constrain(totals, mesh)
         (_, totals), _ = jax.lax.scan(one_step, (state, totals), jax.random.split(run_key, steps))
         length = jnp.sum(totals["length"])
         return {
@@ -161,25 +174,37 @@ def record_episodes(env, agent: Agent, adversary, mode: str, rate: float, place:
     return {"positions": positions, "valid": shown, "used": used, "violation": violated.any(axis=0)}
 
 
-def make_grid_runner(env, agent: Agent, adversary, place: str, episodes: int, steps: int | None = None):
-    """run(kinds (P,), rates (P,), factors (P,), thresholds (P,) | None, key) -> {metric: (P,)}: one jit.
+def make_grid_runner(env, agent: Agent, adversary, place: str, episodes: int, steps: int | None = None,
+                     mesh: Any = None):
+    """run(kinds (P,) tuple of MODES indices, rates (P,), factors (P,), thresholds (P,) | None, key)
+    -> {metric: (P,)}: one jit for the whole grid.
 
-    `thresholds` replaces agent.params["threshold"] per point (TAS-RL's T_shield sweep)."""
-    study = make_study(env, agent, adversary, place, episodes, steps)
+    Points are grouped by kind inside that jit (a static choice per group, so each group computes only
+    the replacement actions it uses) and vmapped over rate, factor and threshold. `thresholds` replaces
+    agent.params["threshold"] per point (TAS-RL's T_shield sweep)."""
+    study = make_study(env, agent, adversary, place, episodes, steps, mesh)
 
     def point(kind, rate, factor, threshold, agent_params, adversary_params, key):
         if threshold is not None:
             agent_params = dict(agent_params, threshold=threshold)
         return study(agent_params, adversary_params, scaled_params(env, factor), kind, rate, key)
 
-    @jax.jit
+    @partial(jax.jit, static_argnums=0)
     def run(kinds, rates, factors, thresholds, agent_params, adversary_params, key):
-        threshold_axis = None if thresholds is None else 0
-        return jax.vmap(point, in_axes=(0, 0, 0, threshold_axis, None, None, None))(
-            kinds, rates, factors, thresholds, agent_params, adversary_params, key)
+        trace_count["grid"] += 1
+        groups, outputs = [], []
+        for kind in sorted(set(kinds)):
+            index = np.array([i for i, k in enumerate(kinds) if k == kind])
+            sub = None if thresholds is None else thresholds[index]
+            batched = jax.vmap(lambda r, f, t, kind=kind: point(kind, r, f, t, agent_params, adversary_params, key),
+                               in_axes=(0, 0, None if sub is None else 0))
+            groups.append(index)
+            outputs.append(batched(rates[index], factors[index], sub))
+        order = np.argsort(np.concatenate(groups))
+        return {m: jnp.concatenate([o[m] for o in outputs])[order] for m in METRICS}
 
     return lambda kinds, rates, factors, thresholds, key: run(
-        kinds, rates, factors, thresholds, agent.params, adversary.params, key)
+        tuple(int(k) for k in kinds), rates, factors, thresholds, agent.params, adversary.params, key)
 
 
 def grid_points(modes: Sequence[str], rates: Sequence[float], factors: Sequence[float] = (1.0,),
@@ -215,15 +240,15 @@ def grid_points(modes: Sequence[str], rates: Sequence[float], factors: Sequence[
 
 
 def run_grid(env, agent: Agent, adversary, points: list[dict], place: str, episodes: int, seed: int,
-             steps: int | None = None) -> list[dict]:
+             steps: int | None = None, mesh: Any = None) -> list[dict]:
     """Every point's metrics as result rows (one compiled call for the whole list)."""
-    run = make_grid_runner(env, agent, adversary, place, episodes, steps)
-    kinds = jnp.asarray([mode_index(p["perturbation"]) for p in points], jnp.int32)
+    run = make_grid_runner(env, agent, adversary, place, episodes, steps, mesh)
+    kinds = [mode_index(p["perturbation"]) for p in points]
     rates = jnp.asarray([p["rate"] for p in points], jnp.float32)
     factors = jnp.asarray([p["factor"] for p in points], jnp.float32)
     has_thresholds = points[0]["threshold"] is not None
     thresholds = jnp.asarray([p["threshold"] for p in points], jnp.float32) if has_thresholds else None
-    metrics = jax.device_get(run(kinds, rates, factors, thresholds, jax.random.PRNGKey(seed)))
+    metrics = distributed.fetch(run(kinds, rates, factors, thresholds, jax.random.PRNGKey(seed)))
     defaults = env.default_params()
     rows = []
     for i, p in enumerate(points):
@@ -248,13 +273,14 @@ def run_sweep(sweep: str, env_name: str, runs_dir, algos: Sequence[str] | None =
               modes: Sequence[str] = ("random", "aaa"), rates: Sequence[float] = DEFAULT_RATES,
               factors: Sequence[float] | None = None, thresholds: Sequence[float] | None = None,
               places: Sequence[str] = ("policy",), episodes: int = 100, seed: int = 0,
-              threshold_points: int = 21, log=print) -> dict:
+              threshold_points: int = 21, log=print, mesh: Any = None) -> dict:
     """One sweep on runs_dir/<env>/: every algorithm, every grid point; returns the results dict
     ({"rows": [...], ...}) that reports.write_results turns into files. Nothing is written here.
 
     perturbation: modes × rates at the training dynamics; dynamics: × `factors` (Table 5);
     threshold: TAS-RL only, × T_shield values (`thresholds`, or `threshold_points` spanning the
-    Q_adv range recorded in threshold.json, plus the chosen value).
+    Q_adv range recorded in threshold.json, plus the chosen value). mesh: split the episodes over
+    several devices (make_study).
     """
     from pathlib import Path
 
@@ -306,7 +332,7 @@ def run_sweep(sweep: str, env_name: str, runs_dir, algos: Sequence[str] | None =
             import time
 
             start = time.perf_counter()
-            rows += run_grid(env, agent, adversary, points, place, episodes, seed)
+            rows += run_grid(env, agent, adversary, points, place, episodes, seed, mesh=mesh)
             log(f"[{env_name}/{sweep}] {name} ({place}): {len(points)} points x {episodes} episodes "
                 f"in {time.perf_counter() - start:.1f} s")
     return {"sweep": sweep, "env": env_name, "seed": seed, "episodes": episodes, "runs": str(env_dir),

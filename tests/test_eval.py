@@ -128,9 +128,11 @@ def test_a_sweep_compiles_once_whatever_its_size_and_is_deterministic():
     small = sweeps.grid_points(("random",), (0.0,))
     large = sweeps.grid_points(("random", "aaa", "additive"), (0.0, 0.5, 1.0), (1.0, 4.0))
     for points in (small, large):
-        before = sweeps.trace_count["study"]
+        before = dict(sweeps.trace_count)
         rows = sweeps.run_grid(NAV1, agent, adversary, points, "policy", 16, seed=3)
-        assert sweeps.trace_count["study"] - before == 1
+        assert sweeps.trace_count["grid"] - before["grid"] == 1  # one compilation for the whole grid
+        kinds = len({p["perturbation"] for p in points})
+        assert sweeps.trace_count["study"] - before["study"] == kinds  # traced once per kind group
         assert len(rows) == len(points)
     again = sweeps.run_grid(NAV1, agent, adversary, large, "policy", 16, seed=3)
     assert again == rows
@@ -236,3 +238,53 @@ def test_tiny_sweeps_end_to_end(tiny_nav1_run, tmp_path, capsys):
     assert eval_cli.main([*args, "--render", "2"]) == 0
     assert (out / "nav1" / "render" / "episodes.png").exists()
     assert len(list((out / "nav1" / "render").glob("*.gif"))) == 4
+
+
+SHARDED_SWEEP = """
+import json, sys, types
+import jax, jax.numpy as jnp
+import envs_mjx
+from tasrl_jax import distributed, sweeps
+from tasrl_jax.agents import Agent
+env = envs_mjx.make("nav1")
+def correct(p, obs, a, k):
+    return jnp.where((obs[:, 1:] < -2.0), jnp.array([0.0, 1.0]), a), obs[:, 1] < -2.0
+agent = Agent("scripted", lambda p, obs, k: jnp.broadcast_to(jnp.array([1.0, 0.0]), obs.shape), correct, {}, "nav1")
+adversary = types.SimpleNamespace(apply_fn=lambda p, obs, k: jnp.broadcast_to(jnp.array([0.0, -1.0]), obs.shape), params={})
+mesh = distributed.make_batch_mesh(int(sys.argv[1]))
+points = sweeps.grid_points(("random", "aaa"), (0.0, 0.5, 1.0), (1.0, 8.0))
+print(json.dumps({"devices": len(mesh.devices.flat), "rows": sweeps.run_grid(env, agent, adversary, points, "policy", 16, 5, mesh=mesh)}))
+"""
+
+
+def test_a_sweep_split_over_four_devices_equals_one_device():
+    """CPU-simulated devices: XLA_FLAGS must be set before JAX starts, hence subprocesses."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(root), env.get("PYTHONPATH")]))
+    results = {}
+    for devices in (1, 4):
+        run_env = dict(env, XLA_FLAGS="--xla_force_host_platform_device_count=4") if devices == 4 else env
+        out = subprocess.run([sys.executable, "-c", SHARDED_SWEEP, str(devices)], env=run_env, capture_output=True,
+                             text=True, timeout=600)
+        assert out.returncode == 0, out.stderr[-2000:]
+        results[devices] = json.loads(out.stdout.strip().splitlines()[-1])
+    assert results[4]["devices"] == 4
+    one, four = results[1]["rows"], results[4]["rows"]
+    assert [r["violations"] for r in one] == [r["violations"] for r in four]
+    for a, b in zip(one, four):
+        for metric in ("success", "return", "shield_rate", "length"):
+            assert a[metric] == pytest.approx(b[metric], rel=1e-5, abs=1e-6)
+
+
+def test_episodes_that_do_not_split_evenly_are_refused_by_name():
+    from tasrl_jax import distributed
+
+    mesh = types.SimpleNamespace(size=3)  # stands for a 3-device mesh (only its size is read)
+    with pytest.raises(distributed.DeviceError, match="--episodes=100 does not divide evenly over --devices 3"):
+        sweeps.make_study(NAV1, scripted_agent([1.0, 0.0]), fake_adversary([0.0, 0.0]), "policy", 100, mesh=mesh)
