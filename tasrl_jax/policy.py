@@ -62,7 +62,7 @@ class Policy:
 
 
 def _load_sac(path: Path, saved: dict, seed_index: int, step: int | None) -> Policy:
-    from tasrl_jax.sac.networks import SACParams, make_critic_fn, make_inference_fn, make_sac_networks
+    from tasrl_jax.sac.networks import SACParams, make_sac_networks
     from tasrl_jax.sac.train import load_run_config
 
     _, config = load_run_config(path)
@@ -85,14 +85,22 @@ def _load_sac(path: Path, saved: dict, seed_index: int, step: int | None) -> Pol
     params = ckpt.restore_checkpoint(path, {"params": stacked}, step=step)["params"]
     params = jax.tree.map(lambda x: jax.numpy.asarray(x[seed_index]), params)
     meta = ckpt.read_meta(path, step)
+    return sac_policy(networks, params, config, sac_config, "sac", saved.get("stage", section), path, seed_index, meta)
+
+
+def sac_policy(networks, params, config, section_config, learner: str, stage: str, path: Path, seed_index: int,
+               meta: dict) -> Policy:
+    """A Policy around SAC networks and one seed's SACParams (SAC stages and the baselines' π)."""
+    from tasrl_jax.sac.networks import make_critic_fn, make_inference_fn
+
     return Policy(
         apply_fn=make_inference_fn(networks),
         critic_fn=make_critic_fn(networks),
         params=params,
         config=config,
-        section_config=sac_config,
-        learner="sac",
-        stage=saved.get("stage", section),
+        section_config=section_config,
+        learner=learner,
+        stage=stage,
         env_name=config.env,
         path=path,
         seed_index=seed_index,

@@ -96,27 +96,11 @@ def _load_agent(algo: str, env_dir, seed_index: int = 0) -> agents.Agent:
 
 def _load_policy(path: Path, saved: dict, seed_index: int, step: int | None) -> policy_module.Policy:
     """π of a baseline run as a tasrl_jax.policy.Policy (critic = min of the task critics)."""
-    from tasrl_jax.sac.networks import SACParams, make_critic_fn, make_inference_fn
+    from tasrl_jax.sac.networks import SACParams
 
     trainer, params, meta, algo, config = load_baseline(path, seed_index, step)
-    sac = trainer.networks
-    return policy_module.Policy(
-        apply_fn=make_inference_fn(sac),
-        critic_fn=make_critic_fn(sac),
-        params=SACParams(policy=params.policy, critic=params.critic),
-        config=config,
-        section_config=config.task,
-        learner=LEARNER,
-        stage=algo,
-        env_name=config.env,
-        path=path,
-        seed_index=seed_index,
-        iteration=int(meta.get("iteration", meta["step"])),
-        env_steps=int(meta.get("env_steps", -1)),
-        action_low=sac.action_low,
-        action_high=sac.action_high,
-        networks=sac,
-    )
+    params = SACParams(policy=params.policy, critic=params.critic)
+    return policy_module.sac_policy(trainer.networks, params, config, config.task, LEARNER, algo, path, seed_index, meta)
 
 
 for _algo in BASELINE_ALGORITHMS:
