@@ -42,7 +42,7 @@ def _load_sac_agent(env_dir: Path, seed_index: int = 0) -> Agent:
     """Plain π_task (deterministic), the paper's "SAC" row."""
     from tasrl_jax.policy import load_policy
 
-    task = _require(env_dir / "task", load_policy, seed_index)
+    task = load_policy(env_dir / "task", seed_index=seed_index)
     networks = task.networks
     return Agent(
         name="sac",
@@ -59,7 +59,7 @@ def _load_tasrl_agent(env_dir: Path, seed_index: int = 0, threshold: float | Non
     from tasrl_jax.policy import load_policy
     from tasrl_jax.shield import load_shield
 
-    task = _require(env_dir / "task", load_policy, seed_index)
+    task = load_policy(env_dir / "task", seed_index=seed_index)
     for needed in ("adversary", "safety"):
         if not (env_dir / needed).is_dir():
             raise FileNotFoundError(f"tasrl needs {env_dir / needed}: run `python train.py --env {task.env_name}`")
@@ -77,12 +77,6 @@ def _load_tasrl_agent(env_dir: Path, seed_index: int = 0, threshold: float | Non
         env_name=task.env_name,
         info={"task": str(task.path), "threshold": shield.threshold, "threshold_source": shield.threshold_source},
     )
-
-
-def _require(path: Path, loader: Callable, seed_index: int):
-    if not path.is_dir():
-        raise FileNotFoundError(f"no run folder {path}")
-    return loader(path, seed_index=seed_index)
 
 
 # name -> loader(env_dir, seed_index) -> Agent. Baselines add theirs (tasrl_jax.baselines registers).

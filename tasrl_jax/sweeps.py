@@ -22,7 +22,9 @@ agent's steps where its correction took over (NaN for agents without one), lengt
 
 from __future__ import annotations
 
+import time
 from functools import partial
+from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import jax
@@ -282,8 +284,6 @@ def run_sweep(sweep: str, env_name: str, runs_dir, algos: Sequence[str] | None =
     Q_adv range recorded in threshold.json, plus the chosen value). mesh: split the episodes over
     several devices (make_study).
     """
-    from pathlib import Path
-
     from tasrl_jax.agents import available_agents, known_agents, load_agent
     from tasrl_jax.policy import load_policy
 
@@ -329,8 +329,6 @@ def run_sweep(sweep: str, env_name: str, runs_dir, algos: Sequence[str] | None =
             raise ValueError(f"{env_dir}/{name} was trained on {agent.env_name}, not {env_name}")
         agents[name] = agent.info
         for place in places:
-            import time
-
             start = time.perf_counter()
             rows += run_grid(env, agent, adversary, points, place, episodes, seed, mesh=mesh)
             log(f"[{env_name}/{sweep}] {name} ({place}): {len(points)} points x {episodes} episodes "
