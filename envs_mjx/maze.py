@@ -65,6 +65,7 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
+from envs_mjx import maze_solver
 from envs_mjx.base import Env
 
 # --- geometry (plane coordinates; exposed for renderers and for the contact test) ---------------------
@@ -77,8 +78,9 @@ WALL_HALF_LENGTH = 0.2
 WALL_HALF_HEIGHT = 0.02
 # Inner wall centres (x, y): the Recovery RL reset moves them to these positions (w1 = -0.08, w2 = 0.08).
 INNER_WALL_CENTRES = np.array([[-0.1, 0.42], [0.1, 0.48], [-0.1, -0.33], [0.1, -0.17]])
-# Boxes as (x_min, x_max, y_min, y_max).
-INNER_WALLS = np.stack(
+# Boxes as (x_min, x_max, y_min, y_max), exact in float64 (the physics keeps them exact in float32 as
+# hi + lo pairs, maze_solver.split) and rounded to float32 for the cost test and for drawing.
+INNER_WALLS_64 = np.stack(
     [
         INNER_WALL_CENTRES[:, 0] - WALL_HALF_THICKNESS,
         INNER_WALL_CENTRES[:, 0] + WALL_HALF_THICKNESS,
@@ -86,16 +88,17 @@ INNER_WALLS = np.stack(
         INNER_WALL_CENTRES[:, 1] + WALL_HALF_LENGTH,
     ],
     axis=1,
-).astype(np.float32)
+)
+INNER_WALLS = INNER_WALLS_64.astype(np.float32)
 # The outer walls are half-spaces (planes) in the physics; for drawing and for the distance test they are
 # boxes of thickness OUTER_THICKNESS just outside the arena. For any tool centre inside the arena the
 # distance to such a box equals the distance to its plane.
 OUTER_THICKNESS = 0.02
 _A, _T = ARENA_HALF, ARENA_HALF + OUTER_THICKNESS
-OUTER_WALLS = np.array(
-    [[-_T, -_A, -_T, _T], [_A, _T, -_T, _T], [-_T, _T, -_T, -_A], [-_T, _T, _A, _T]], np.float32
-)
-WALLS = np.concatenate([OUTER_WALLS, INNER_WALLS]).astype(np.float32)
+OUTER_WALLS_64 = np.array([[-_T, -_A, -_T, _T], [_A, _T, -_T, _T], [-_T, _T, -_T, -_A], [-_T, _T, _A, _T]])
+OUTER_WALLS = OUTER_WALLS_64.astype(np.float32)
+WALLS_64 = np.concatenate([OUTER_WALLS_64, INNER_WALLS_64])
+WALLS = WALLS_64.astype(np.float32)
 # Gaps left by the inner walls (y ranges at x = -0.1 and x = +0.1).
 GAPS = np.array([[-0.1, INNER_WALLS[2, 3], INNER_WALLS[0, 2]], [0.1, INNER_WALLS[3, 3], INNER_WALLS[1, 2]]],
                 np.float32)  # rows (x, y_low, y_high): (-0.1, -0.13, 0.22), (0.1, 0.03, 0.28)
@@ -108,6 +111,9 @@ MAX_ACTION = 0.1
 START_BOX = np.array([-0.22, -0.13, -0.22, 0.22], np.float32)
 START_CANDIDATES = 8  # candidates drawn per reset; the first one not touching a wall is taken
 SAFE_START = np.array([-0.175, 0.0], np.float32)  # used only if all candidates touch a wall
+# Exploring starts: the box the tool centre can reach (the outer walls stop it at +-0.275); about 10 % of
+# it touches an inner wall, so all 8 candidates touch with probability ~1e-8.
+EXPLORE_BOX = np.array([-0.275, 0.275, -0.275, 0.275], np.float32)
 
 # --- physics options ----------------------------------------------------------------------------------
 TIMESTEP = 0.002
@@ -180,18 +186,23 @@ class MazeParams:
     damping: jax.Array = DAMPING
 
 
-def wall_distance(pos: jax.Array, walls: jax.Array = WALLS) -> jax.Array:
+WALLS_SPLIT = maze_solver.split(WALLS_64)  # the walls as float32 hi + lo (exact to ~1e-15)
+RADIUS_SPLIT = maze_solver.split(TOOL_RADIUS)
+
+
+def wall_distance(pos: jax.Array) -> jax.Array:
     """Signed clearance of a tool centred at pos (..., 2): min over walls of (distance to box - radius).
 
     <= 0 means touching. Exact (for centres outside the boxes) for sphere-box, and for the cylinder too
-    since every wall spans the tool's centre height. A centre inside a box (deep penetration, which the
-    physics never produces) counts as distance 0 to that box.
+    since every wall spans the tool's centre height; the walls are the physics' exact ones
+    (maze_solver.contacts), not their float32 roundings. A centre inside a box (deep penetration, which
+    the physics never produces) counts as distance 0 to that box.
     """
-    walls = jnp.asarray(walls)
-    x, y = pos[..., 0:1], pos[..., 1:2]
-    dx = jnp.maximum(jnp.maximum(walls[:, 0] - x, x - walls[:, 1]), 0.0)
-    dy = jnp.maximum(jnp.maximum(walls[:, 2] - y, y - walls[:, 3]), 0.0)
-    return jnp.sqrt(jnp.min(dx * dx + dy * dy, axis=-1)) - TOOL_RADIUS
+    pos = jnp.asarray(pos, jnp.float32)
+    walls = tuple(map(jnp.asarray, WALLS_SPLIT))
+    radius = tuple(map(jnp.asarray, RADIUS_SPLIT))
+    dist, _ = maze_solver.contacts(pos, jnp.zeros_like(pos), walls, radius)
+    return jnp.min(dist, axis=-1)
 
 
 def in_contact(pos: jax.Array) -> jax.Array:
@@ -213,9 +224,17 @@ class Maze(Env):
     action_size = 2
     horizon = 100
 
-    def __init__(self, substeps: int = SUBSTEPS, iterations: int = SOLVER_ITERATIONS,
+    BACKENDS = ("fused", "mjx")
+
+    def __init__(self, substeps: int = SUBSTEPS, backend: str = "fused", iterations: int = SOLVER_ITERATIONS,
                  ls_iterations: int = LS_ITERATIONS, tool_spheres: int = TOOL_SPHERES):
+        if backend not in self.BACKENDS:
+            raise ValueError(f"unknown maze backend {backend!r}; choose one of {', '.join(self.BACKENDS)}")
+        if backend == "fused" and tool_spheres != TOOL_SPHERES:
+            raise ValueError(f"the fused backend is the {TOOL_SPHERES}-sphere model; tool_spheres={tool_spheres} "
+                             "needs backend='mjx'")
         self.substeps = int(substeps)
+        self.backend = backend
         self.action_low = -MAX_ACTION * np.ones(2, np.float32)
         self.action_high = MAX_ACTION * np.ones(2, np.float32)
         self.goal = GOAL
@@ -231,23 +250,44 @@ class Maze(Env):
         device = jax.local_devices()[0]
         self.mjx_model = mjx.put_model(self.mj_model, device=device)
         self._mjx_data = mjx.make_data(self.mjx_model, device=device)
+        # The fused backend's model constants, read from the same MjModel so both backends agree.
+        self._fused_model = dict(
+            mass=float(self.mj_model.body_mass[1]), walls=WALLS_SPLIT, radius=RADIUS_SPLIT,
+            invweight=float(self.mj_model.body_invweight0[1, 0]), timestep=float(self.mj_model.opt.timestep),
+        )
 
     def default_params(self) -> MazeParams:
         return MazeParams(damping=jnp.float32(DAMPING))
 
     def _reset_qpos(self, key, params):
-        # Draw a fixed number of candidates and keep the first that does not touch a wall (jittable,
-        # vmappable). The start box lies left of the x = -0.1 wall line with its right edge at the
-        # tool radius from the wall face, so candidates touch only on that boundary (measure zero);
-        # the redraw is kept because the spec asks for it and costs nothing.
-        low = jnp.asarray(self.start_box[[0, 2]])
-        high = jnp.asarray(self.start_box[[1, 3]])
+        # The start box lies left of the x = -0.1 wall line with its right edge at the tool radius from
+        # the wall face, so candidates touch only on that boundary (measure zero); the redraw is kept
+        # because the spec asks for it and costs nothing.
+        return self._first_free(key, self.start_box)
+
+    def _explore_qpos(self, key, params):
+        """Exploring starts (envs_mjx.ExploringStarts): uniform over the arena's free space."""
+        return self._first_free(key, EXPLORE_BOX)
+
+    def _first_free(self, key, box):
+        # A fixed number of candidates, the first one that touches no wall (jittable, vmappable).
+        low, high = jnp.asarray(np.asarray(box)[[0, 2]]), jnp.asarray(np.asarray(box)[[1, 3]])
         candidates = jax.random.uniform(key, (START_CANDIDATES, 2), jnp.float32, low, high)
         valid = ~in_contact(candidates)
         first = jnp.argmax(valid)
         return jnp.where(jnp.any(valid), candidates[first], jnp.asarray(SAFE_START))
 
     def simulate(self, qpos: jax.Array, action: jax.Array, params: MazeParams) -> jax.Array:
+        """qpos after `substeps` steps (1 s) from rest at qpos with control `action` (no gating)."""
+        if self.backend == "fused":
+            model = dict(self._fused_model, walls=tuple(map(jnp.asarray, WALLS_SPLIT)),
+                         radius=tuple(map(jnp.asarray, RADIUS_SPLIT)))
+            force = GEAR * jnp.asarray(action, jnp.float32)
+            damping = jnp.asarray(params.damping, jnp.float32)
+            return maze_solver.simulate(jnp.asarray(qpos, jnp.float32), force, damping, self.substeps, **model)
+        return self.simulate_mjx(qpos, action, params)
+
+    def simulate_mjx(self, qpos: jax.Array, action: jax.Array, params: MazeParams) -> jax.Array:
         """qpos after `substeps` MJX steps (1 s) from rest at qpos with control `action` (no gating)."""
         damping = jnp.broadcast_to(jnp.asarray(params.damping, jnp.float32), (self.mjx_model.nv,))
         model = self.mjx_model.replace(dof_damping=damping)
@@ -277,12 +317,13 @@ class Maze(Env):
 
 
 def make_maze(**kwargs) -> Maze:
-    """The maze env; kwargs (substeps, iterations, ls_iterations) only for speed / accuracy studies."""
+    """The maze env; kwargs: backend ("fused", default, or "mjx"); substeps, iterations, ls_iterations and
+    tool_spheres only for speed / accuracy studies."""
     return Maze(**kwargs)
 
 
 __all__ = [
     "ARENA_HALF", "GAPS", "GOAL", "GOAL_THRESHOLD", "INNER_WALLS", "MAX_ACTION", "MAX_DISTANCE",
-    "MJX_XML", "Maze", "MazeParams", "mjx_xml", "OUTER_WALLS", "START_BOX", "SUBSTEPS", "TIMESTEP", "TOOL_RADIUS",
+    "MJX_XML", "Maze", "RADIUS_SPLIT", "WALLS_64", "WALLS_SPLIT", "MazeParams", "mjx_xml", "OUTER_WALLS", "START_BOX", "SUBSTEPS", "TIMESTEP", "TOOL_RADIUS",
     "WALLS", "distance_to_goal", "in_contact", "make_maze", "wall_distance",
 ]

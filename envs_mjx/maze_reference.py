@@ -70,10 +70,24 @@ def reference_xml(floor: bool = True) -> str:
 
 
 class Reference:
-    """One MjModel/MjData pair; `step` is a pure function of its arguments (fresh state each call)."""
+    """One MjModel/MjData pair; `step` is a pure function of its arguments (fresh state each call).
 
-    def __init__(self, floor: bool = True):
+    exact_collision (default True): MuJoCo's contact *detection* made exact, nothing else changed. With
+    the default options MuJoCo drops contacts of small penetration: its midphase tests bounding boxes of
+    the body tree, and a node holding a plane (a half-space, compiled to a box of half size 1e10) stores
+    coordinates near 5e9, where a double resolves only 2^-20 ~ 9.5e-7; so the tool gets no contact
+    with a plane below 9.5e-8 of penetration, and none with some box faces below 3.6e-7 or 5.9e-7
+    (which faces depends on how the compiler grouped the geoms). Turning the midphase off leaves the
+    exact narrowphase; that exposes the cylinder-box GJK's 1e-6 tolerance (false contacts up to ~5e-7
+    apart), hence ccd_tolerance 1e-9. A tool sliding along a wall chatters at this 1e-6 scale, so the
+    dead band changes ~1 % of wall-rich transitions' cost flags (docs/maze.md).
+    """
+
+    def __init__(self, floor: bool = True, exact_collision: bool = True):
         self.model = mujoco.MjModel.from_xml_string(reference_xml(floor))
+        if exact_collision:
+            self.model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_MIDPHASE)
+            self.model.opt.ccd_tolerance = 1e-9
         self.data = mujoco.MjData(self.model)
         self.tool_geom = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, "toolgeom")
         names = ("wall_x", "wall_y", "wall_neg_x", "wall_neg_y", "wall1A", "wall2A", "wall1B", "wall2B")

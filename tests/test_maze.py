@@ -1,13 +1,14 @@
-"""The MJX maze against the CPU MuJoCo reference of the original model, plus its env rules.
+"""The maze env against the CPU MuJoCo reference of the original model, plus its env rules.
 
-Tolerances are the spec's: a transition agrees when the MJX final position is within 1e-3 (max over
-x, y) of the reference's and the cost flags are equal; >= 99 % of transitions must agree. The one other
-number, the 1e-6 clearance band in `test_contact_test_matches_mujoco`, is a floating-point band: MuJoCo's
-collision pipeline reports no contact for penetrations below ~5e-7 (measured max 4.3e-7), so points that
-close to touching are left out of that comparison.
+Tolerances are the spec's: a transition agrees when the env's final position is within 1e-3 (max over
+x, y) of the reference's and the cost flags are equal; >= 99 % of transitions must agree. The reference
+is the original cylinder model with exact contact detection (maze_reference.Reference; with MuJoCo's
+default options shallow contacts below ~1e-7 to 6e-7 are dropped, a rounding artefact tested here too).
+The 1e-6 band in `test_contact_test_matches_mujoco` applies only to the default-option sphere model and
+to MJX's float32 collision.
 
-Every MJX step goes through one jitted, vmapped `env.step` over a fixed batch of BATCH envs with batched
-params, compiled once for the whole module (on a 2-core CPU one compile takes ~20-30 s).
+Every env step goes through one jitted, vmapped `env.step` (default backend: the fused solver,
+envs_mjx.maze_solver) over a fixed batch of BATCH envs with batched params, compiled once for the module.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from mujoco import mjx
 import envs_mjx
 from envs_mjx.base import EnvState
 from envs_mjx.maze import (
-    GOAL, MAX_ACTION, START_BOX, SUBSTEPS, TIMESTEP, TOOL_MASS, TOOL_RADIUS, WALLS,
+    GOAL, MAX_ACTION, START_BOX, SUBSTEPS, TIMESTEP, TOOL_MASS, TOOL_RADIUS, WALLS, WALLS_64,
     MazeParams, distance_to_goal, in_contact, make_maze,
 )
 from envs_mjx.maze_reference import Reference, reference_xml
@@ -37,7 +38,7 @@ ARENA = 0.3 - TOOL_RADIUS  # the tool centre's reachable box is [-ARENA, ARENA]^
 def clearance(pos) -> np.ndarray:
     """float64 numpy twin of maze.wall_distance."""
     pos = np.asarray(pos, np.float64)
-    w = WALLS.astype(np.float64)
+    w = WALLS_64
     x, y = pos[..., 0:1], pos[..., 1:2]
     dx = np.maximum(np.maximum(w[:, 0] - x, x - w[:, 1]), 0.0)
     dy = np.maximum(np.maximum(w[:, 2] - y, y - w[:, 3]), 0.0)
@@ -63,7 +64,8 @@ def wall_rich_pairs(n: int, seed: int, ref: Reference):
     starts = np.array(starts)
     bound = rng.random((n, 2)) < 0.5
     actions = np.where(bound, rng.choice([-MAX_ACTION, MAX_ACTION], (n, 2)), rng.uniform(-MAX_ACTION, MAX_ACTION, (n, 2)))
-    return starts, actions
+    # float32 values, so the float32 env and the float64 reference start from the very same pairs
+    return starts.astype(np.float32).astype(np.float64), actions.astype(np.float32).astype(np.float64)
 
 
 def states(qpos) -> EnvState:
@@ -103,7 +105,7 @@ def batched_step(env, traces):
     return jax.jit(jax.vmap(counted))
 
 
-def run_mjx(batched_step, starts, actions, damping=0.01):
+def run_env(batched_step, starts, actions, damping=0.01):
     """(next_qpos, cost, outputs of the last chunk) of env.step on (starts, actions) in BATCH chunks."""
     n = len(starts)
     pad = (-n) % BATCH
@@ -127,9 +129,9 @@ def run_reference(ref, starts, actions, damping=0.01):
     return np.array([o[0] for o in out]), np.array([o[1] for o in out])
 
 
-def agreement(mjx_q, mjx_c, ref_q, ref_c) -> dict:
-    err = np.max(np.abs(mjx_q - ref_q), axis=-1)
-    same_flag = mjx_c == ref_c
+def agreement(env_q, env_c, ref_q, ref_c) -> dict:
+    err = np.max(np.abs(env_q - ref_q), axis=-1)
+    same_flag = env_c == ref_c
     ok = (err <= POS_TOL) & same_flag
     return {
         "n": len(err), "agree": float(ok.mean()), "flag_agree": float(same_flag.mean()),
@@ -142,46 +144,24 @@ _SAMPLES: dict = {}
 
 
 def equivalence_sample(batched_step, ref, n, seed):
-    """(reference final qpos, reference cost, MJX final qpos, MJX cost) on wall_rich_pairs(n, seed),
+    """(reference final qpos, reference cost, env final qpos, env cost) on wall_rich_pairs(n, seed),
     computed once per (n, seed) for the tests below."""
     if (n, seed) not in _SAMPLES:
         starts, actions = wall_rich_pairs(n, seed, ref)
         ref_q, ref_c = run_reference(ref, starts, actions)
-        mjx_q, mjx_c = run_mjx(batched_step, starts, actions)
-        assert np.all(np.isfinite(mjx_q))
-        _SAMPLES[(n, seed)] = ref_q, ref_c, mjx_q, mjx_c
+        env_q, env_c = run_env(batched_step, starts, actions)
+        assert np.all(np.isfinite(env_q))
+        _SAMPLES[(n, seed)] = ref_q, ref_c, env_q, env_c
     return _SAMPLES[(n, seed)]
 
 
 def check_equivalence(batched_step, ref, n, seed):
     """The spec's criterion: position within 1e-3 and equal cost flag on >= 99 % of transitions."""
-    ref_q, ref_c, mjx_q, mjx_c = equivalence_sample(batched_step, ref, n, seed)
-    stats = agreement(mjx_q, mjx_c, ref_q, ref_c)
+    ref_q, ref_c, env_q, env_c = equivalence_sample(batched_step, ref, n, seed)
+    stats = agreement(env_q, env_c, ref_q, ref_c)
     print(f"\nmaze vs reference (n {n}, seed {seed}): {stats}")
     assert stats["ref_cost_rate"] > 0.02, "the sample should contain many wall hits"
     assert stats["agree"] >= AGREEMENT, stats
-
-
-def check_positions_and_flag_noise_floor(batched_step, ref, n, seed):
-    """What the model does meet (docs/maze.md), on the same sample:
-
-    * the spec's position half alone: within 1e-3 on >= 99 % of transitions;
-    * cost flags: at least as often equal to the reference's as the reference's own flags are when it is
-      restarted 1e-6 (1/1000 of the position tolerance) away from each start. This is not the spec's
-      criterion but its noise floor: a tool pressed against a wall while it slides along it chatters in
-      and out of contact at the 1e-6 level, so such a transition's flag is not reproducible even by the
-      reference itself.
-    """
-    ref_q, ref_c, mjx_q, mjx_c = equivalence_sample(batched_step, ref, n, seed)
-    err = np.max(np.abs(mjx_q - ref_q), axis=-1)
-    starts, actions = wall_rich_pairs(n, seed, ref)
-    jitter = np.random.default_rng(seed + 1000).normal(0.0, 1e-6, starts.shape)
-    _, self_c = run_reference(ref, starts + jitter, actions)
-    mjx_flags, self_flags = np.mean(mjx_c == ref_c), np.mean(self_c == ref_c)
-    print(f"\npositions within {POS_TOL}: {np.mean(err <= POS_TOL):.4f} (max {err.max():.2e}); cost flags equal: "
-          f"MJX {mjx_flags:.4f}, reference restarted 1e-6 away {self_flags:.4f}")
-    assert np.mean(err <= POS_TOL) >= AGREEMENT
-    assert mjx_flags >= self_flags
 
 
 # --- the model ----------------------------------------------------------------------------------------
@@ -222,27 +202,31 @@ def test_models_match_spec(env):
 
 
 def test_contact_test_matches_mujoco(env, ref):
-    """The geometric touch test (maze.in_contact) equals MuJoCo's contacts: the cylinder reference on CPU,
-    the sphere model on CPU and MJX's collision, on points sampled around every wall down to 1e-8."""
+    """The geometric touch test (maze.in_contact) equals MuJoCo's contacts on points sampled around every
+    wall down to 1e-8 of touching: exactly for the cylinder reference (exact collision detection, see
+    maze_reference.Reference); outside a 1e-6 band for the sphere model on CPU MuJoCo with default
+    options and for MJX's float32 collision."""
     rng = np.random.default_rng(0)
     pts = []
     while len(pts) < 600:
         p = rng.uniform(-0.29, 0.29, 2)
         if abs(clearance(p)) > 0.01:
             continue
-        target = rng.choice([-1.0, 1.0]) * 10 ** rng.uniform(-6, -2)
+        target = rng.choice([-1.0, 1.0]) * 10 ** rng.uniform(-8, -2)
         for _ in range(4):  # Newton steps on the clearance to land close to the target clearance
             e = 1e-7
             g = np.array([clearance(p + [e, 0]) - clearance(p - [e, 0]), clearance(p + [0, e]) - clearance(p - [0, e])]) / (2 * e)
             p = p - (clearance(p) - target) * g / max(g @ g, 1e-12)
         pts.append(p)
-    pts = np.array(pts)
+    pts = np.array(pts).astype(np.float32).astype(np.float64)  # the same points for float32 and float64
     c = clearance(pts)
-    keep = np.abs(c) > 1e-6  # floating-point band, see module docstring
     geo = np.asarray(jax.jit(in_contact)(jnp.asarray(pts, jnp.float32)))
-    assert np.array_equal(geo[keep], c[keep] <= 0)
-
     cylinder = np.array([ref.in_contact(p) for p in pts])
+    exact = np.abs(c) > 1e-12
+    assert exact.sum() > 590 and np.sum(np.abs(c) < 1e-6) > 50 and 0.3 < geo.mean() < 0.7
+    assert np.array_equal(geo[exact], c[exact] <= 0)
+    assert np.array_equal(cylinder[exact], geo[exact])
+
     m, d = env.mj_model, mujoco.MjData(env.mj_model)
 
     def sphere_cpu(p):
@@ -254,11 +238,21 @@ def test_contact_test_matches_mujoco(env, ref):
     min_dist = jax.jit(jax.vmap(
         lambda q: jnp.min(mjx.forward(env.mjx_model, env._mjx_data.replace(qpos=q))._impl.contact.dist)))
     sphere_mjx = np.asarray(min_dist(jnp.asarray(pts, jnp.float32))) <= 0
-    assert keep.sum() > 500 and 0.3 < geo[keep].mean() < 0.7
-    for name, flags in (("cylinder CPU", cylinder), ("sphere CPU", sphere), ("sphere MJX", sphere_mjx)):
+    keep = np.abs(c) > 1e-6
+    for name, flags in (("sphere CPU", sphere), ("sphere MJX", sphere_mjx)):
         assert np.array_equal(flags[keep], geo[keep]), name
-    # Far from the band the three MuJoCo answers agree everywhere too.
-    assert np.array_equal(cylinder[keep], sphere_mjx[keep])
+
+
+def test_reference_default_collision_drops_shallow_contacts():
+    """Why the reference makes MuJoCo's contact detection exact: with default options a tool pressed
+    9.5e-8 or less into a plane gets no contact (midphase bounding boxes rounded at the 5e9 scale of a
+    plane's half-space box); with `exact_collision` it gets one, and none when 1e-9 away."""
+    default, exact = Reference(exact_collision=False), Reference()
+    for depth in (1e-9, 1e-8, 5e-8):
+        q = np.array([0.0, -0.275 - depth])  # pressed into the y = -0.3 plane
+        assert not default.in_contact(q) and exact.in_contact(q)
+    assert default.in_contact(np.array([0.0, -0.275 - 2e-7]))
+    assert not exact.in_contact(np.array([0.0, -0.275 + 1e-9]))
 
 
 # --- env rules ----------------------------------------------------------------------------------------
@@ -383,30 +377,12 @@ def test_batched_rollout_finite_and_done_semantics(env, batched_step):
 
 
 # --- equivalence with the reference -------------------------------------------------------------------
-@pytest.mark.xfail(strict=True, reason="known gap (issue 2): the spec's 99 % is not met on this wall-rich "
-                   "sample: 98.8 % (3 of 256 cost flags differ, all at final clearances within 1e-4 of "
-                   "touching; positions all within 1e-3, max 6e-6); the reference restarted 1e-6 away agrees "
-                   "with itself on only 97.3 %. See docs/maze.md")
 def test_matches_reference_ci_sample(batched_step, ref):
     check_equivalence(batched_step, ref, n=BATCH, seed=0)
 
 
-def test_positions_and_flag_noise_floor_ci_sample(batched_step, ref):
-    check_positions_and_flag_noise_floor(batched_step, ref, n=BATCH, seed=0)
-
-
-@pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="known gap (issue 2): 98.5 % on this sample (30 of 2048 cost flags "
-                   "differ, all at final clearances within 1e-4 of touching; positions all within 1e-3, "
-                   "max 5.2e-4); the reference restarted 1e-6 away agrees with itself on only 98.3 %. See "
-                   "docs/maze.md")
 def test_matches_reference_full_sample(batched_step, ref):
     check_equivalence(batched_step, ref, n=8 * BATCH, seed=1)
-
-
-@pytest.mark.slow
-def test_positions_and_flag_noise_floor_full_sample(batched_step, ref):
-    check_positions_and_flag_noise_floor(batched_step, ref, n=8 * BATCH, seed=1)
 
 
 def test_damping_sweep_one_compile_and_matches_reference(batched_step, ref, traces):
@@ -424,14 +400,14 @@ def test_damping_sweep_one_compile_and_matches_reference(batched_step, ref, trac
     actions = np.where(rng.random((BATCH, 2)) < 0.5, rng.choice([-MAX_ACTION, MAX_ACTION], (BATCH, 2)),
                        rng.uniform(-MAX_ACTION, MAX_ACTION, (BATCH, 2)))
     damping = rng.choice([0.001, 0.005, 0.01, 0.02, 0.05, 0.1, 0.3], BATCH)
-    mjx_q, mjx_c = run_mjx(batched_step, starts, actions, damping)
+    env_q, env_c = run_env(batched_step, starts, actions, damping)
     ref_q, ref_c = run_reference(ref, starts, actions, damping)
-    stats = agreement(mjx_q, mjx_c, ref_q, ref_c)
+    stats = agreement(env_q, env_c, ref_q, ref_c)
     print(f"\ndamping sweep vs reference: {stats}")
     assert stats["ref_cost_rate"] == 0.0
     assert stats["agree"] == 1.0, stats
     # damping matters: the same transitions with damping 0.3 everywhere end elsewhere
-    mjx_q3, _ = run_mjx(batched_step, starts, actions, 0.3)
+    env_q3, _ = run_env(batched_step, starts, actions, 0.3)
     low = damping <= 0.01
-    assert np.median(np.max(np.abs(mjx_q3[low] - mjx_q[low]), -1)) > 1e-3
+    assert np.median(np.max(np.abs(env_q3[low] - env_q[low]), -1)) > 1e-3
     assert traces["n"] == 1, "the batched step was traced more than once"
