@@ -305,6 +305,18 @@ def test_nan_action_under_jit_is_a_flagged_no_op():
     assert bool(jnp.isfinite(reward))
 
 
+def test_maze_exploring_starts_cover_the_arena_without_touching():
+    from envs_mjx.maze import in_contact
+
+    env = envs_mjx.ExploringStarts(envs_mjx.make("maze"), 1.0)
+    _, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(4), 4000), env.default_params())
+    pos = np.asarray(state.qpos)
+    assert np.all(np.abs(pos) <= 0.275) and not bool(jnp.any(in_contact(state.qpos)))
+    # the whole arena: every quadrant, beyond both wall lines, not just the start box (x < -0.13)
+    assert pos[:, 0].min() < -0.27 and pos[:, 0].max() > 0.27 and pos[:, 1].min() < -0.27 and pos[:, 1].max() > 0.27
+    assert np.mean(pos[:, 0] > 0.1) > 0.25
+
+
 def test_exploring_starts_cover_the_free_space_at_the_asked_share():
     from envs_mjx.navigation import in_boxes
 
@@ -325,7 +337,9 @@ def test_exploring_starts_cover_the_free_space_at_the_asked_share():
         far = np.linalg.norm(np.asarray(half.qpos) - env.start, axis=1) > 6.0
         assert 0.4 < far.mean() < 0.5   # half explore, and a few of those land near the start
         assert not bool(jnp.any(usual.done))
-    with pytest.raises(NotImplementedError, match="maze has no exploring-start distribution"):
-        envs_mjx.ExploringStarts(envs_mjx.make("maze"), 0.5)
+    from probe_envs import Line
+
+    with pytest.raises(NotImplementedError, match="line has no exploring-start distribution"):
+        envs_mjx.ExploringStarts(Line(), 0.5)
     with pytest.raises(ValueError, match=r"share must be in \[0, 1\], got 1.5"):
         envs_mjx.ExploringStarts(envs_mjx.make("nav1"), 1.5)
