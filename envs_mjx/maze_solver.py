@@ -48,6 +48,7 @@ ROW_N = np.array([1.0, 1.0, 1.0], np.float32)
 ROW_S = np.array([FRICTION, -FRICTION, 0.0], np.float32)
 ROW_WEIGHT = np.array([2.0, 2.0, 4.0], np.float32)
 NEWTON_ITERATIONS = 3  # 2 already converge on a 2048-pair wall-rich sample (to 7e-9); 1 does not
+SUBSTEP_UNROLL = 1  # see simulate
 MAX_CONTACTS = 2  # walls that can touch the tool at once (see constraint_rows)
 
 
@@ -179,11 +180,16 @@ def substep(q, q_low, v, force, damping, *, mass, walls, radius, invweight, time
     return q_new, increment - (q_new - q), v
 
 
-def simulate(q, force, damping, substeps: int, **model):
-    """q after `substeps` substeps from rest under a constant generalised force (one env step)."""
+def simulate(q, force, damping, substeps: int, unroll: int | None = None, **model):
+    """q after `substeps` substeps from rest under a constant generalised force (one env step).
+
+    unroll: substeps per loop iteration (default SUBSTEP_UNROLL); on a GPU a larger one fuses more of
+    the 500 substeps into one kernel (bench/maze.py), with the same arithmetic.
+    """
 
     def body(_, state):
         return substep(*state, force, damping, **model)
 
-    q, q_low, _ = jax.lax.fori_loop(0, substeps, body, (q, jnp.zeros_like(q), jnp.zeros_like(q)))
+    unroll = SUBSTEP_UNROLL if unroll is None else int(unroll)
+    q, q_low, _ = jax.lax.fori_loop(0, substeps, body, (q, jnp.zeros_like(q), jnp.zeros_like(q)), unroll=unroll)
     return q + q_low
