@@ -31,7 +31,7 @@ The MJX model (`MJX_XML`) differs from the original only where MJX forces it or 
   contacts exist (walls contype 0, tool contype 1), so no contact filtering is needed.
 * Joint limits off: the +-0.3 joint range lies behind the outer walls, which stop the tool's centre at
   +-0.275, so the limit rows could never act; leaving them out shrinks the constraint problem.
-* Solver: Newton, 3 iterations, 3 line-search iterations (the reference: up to 100 / 50 until
+* MJX backend solver: Newton, 3 iterations, 3 line-search iterations (the reference: up to 100 / 50 until
   converged). On a calibration sample this gives the same result as MJX's 100 / 50 caps to all printed
   digits (docs/maze.md) at about 1/5 of the cost: under vmap a while loop runs until the slowest env
   converges. 2 iterations is ~1.8x cheaper again but not converged (98.4 % vs 98.6 % flag agreement).
@@ -44,11 +44,13 @@ the spec's tolerance (positions within 1e-3 and equal cost flags on >= 99 % of t
 because the impact transient and the creep of a tool pressed against a wall while sliding along it
 depend on the timestep. `make_maze(substeps=...)` builds such a variant for speed studies only.
 
-Measured against the cylinder reference (tests/test_maze.py, docs/maze.md): positions within 1e-3 on
-100 % of a 2048-pair wall-rich sample (max 5.2e-4), cost flags equal on 98.5 %, every differing flag at
-a final position within 1e-4 of touching. The spec asks 99 %, but the reference restarted 1e-6 away
-from each start agrees with itself on only 98.0-98.3 % of the same flags: on such a sample that part of
-the spec asks more than the original simulator reproduces of itself (strict-xfail tests record the gap).
+Two backends step this model. "fused" (default) is `envs_mjx.maze_solver`: the same MuJoCo equations
+written out for the two dofs, ~25x faster than MJX on a CPU, equal to MJX's `mjx.forward` to float32
+rounding, with the walls exact in float32 and a compensated position. "mjx" runs `mjx.step`.
+
+Measured against the cylinder reference with exact contact detection (tests/test_maze.py,
+docs/maze.md): final position within 1e-3 and the same cost flag on 99.6 % of 12 288 fresh wall-rich
+transitions (100 % of the CI sample, 99.6 % of the 2048-pair test sample), the spec's >= 99 %.
 
 The wall contact for the cost and for "already in contact" is computed geometrically: the distance from
 the tool centre to each wall box in the plane minus the radius, <= 0 means touching. For sphere-box and

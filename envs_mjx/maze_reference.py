@@ -1,6 +1,6 @@
 """CPU MuJoCo reference of the ORIGINAL Recovery RL maze, one transition at a time (numpy + mujoco).
 
-This is the ground truth the MJX maze (`envs_mjx.maze`) is tested against (tests/test_maze.py). It is
+This is the ground truth the maze env (`envs_mjx.maze`) is tested against (tests/test_maze.py). It is
 the Recovery RL model `env/assets/simple_maze.xml` with the inner-wall positions `MazeNavigation.reset`
 writes into `geom_pos` (y = 0.42, -0.33 at x = -0.1 and y = 0.48, -0.17 at x = +0.1) baked in, and
 without the visual assets (skybox, materials, camera, light, invisible target):
@@ -22,7 +22,9 @@ original code, both as the spec asks: contacts are counted tool-wall only (not `
 evaluated at the final position (after `mj_forward`), whereas the original reads `ncon` left over from
 the last `mj_step`, i.e. the contacts of the position one substep (at most ~1e-4) earlier. The original
 also carries the solver warm start across env steps; here every transition starts from fresh data, so a
-transition is a pure function of (qpos, action, damping).
+transition is a pure function of (qpos, action, damping). Contact detection is made exact by default
+(`Reference(exact_collision=True)`: midphase off, ccd_tolerance 1e-9), since MuJoCo's default midphase
+drops contacts shallower than ~1e-7 to 6e-7 (see `Reference`).
 """
 
 from __future__ import annotations
