@@ -1,8 +1,9 @@
 # Maze (SPEC §2): the Recovery RL maze, an MJX point robot through two wall gaps to (0.25, 0).
 # Defaults are SPEC §8 (public configs); every change from them says why.
 env: maze
-# MJX steps the maze with 500 contact substeps per env step: ~200 env steps/s on the 2-core CPU
-# whatever the batch (bench/RESULTS.md), so 16 envs is the CPU size; on a GPU use --num-envs 1024+.
+# 500 contact substeps per env step: the fused solver (envs_mjx.maze_solver) runs ~4k env steps/s on
+# the 2-core CPU from 16 envs up (bench/RESULTS.md); 16 keeps the safety stage's forks (16 x 100 per
+# behaviour episode) CPU-sized. On a GPU use --num-envs 256+.
 num_envs: 16
 seed: 0
 num_seeds: 1
@@ -27,14 +28,14 @@ task:                # π_task: SAC on the env reward
   # at the start distance (~0.3) until the horizon (100 steps).
   cost_penalty: 30.0
   buffer_capacity: 100000
-  # 16k env steps, 4000 updates: ~4 min of training on the 2-core CPU, and NOT enough to reach the
-  # goal there (measured 0 % success; docs/results.md). On a GPU use many more envs and iterations.
+  # 16k env steps, 4000 updates. NOT enough to reach the goal: 0 % success here, and also with 64 envs,
+  # up to 385k env steps and exploring starts (docs/results.md, "The maze").
   num_iterations: 1000
   warmup_iterations: 16      # 256 random steps: one batch
   log_every: 50
   checkpoint_every: 250
-  # Only the final evaluation: 100 maze episodes run all 100 steps x 500 MJX substeps under vmap
-  # (finished episodes are masked, not skipped), ~1 min each on the CPU.
+  # Only the final evaluation (100 maze episodes x 100 steps x 500 substeps; a few seconds with the
+  # fused solver, ~1 min with MJX).
   eval_every: 0
   eval_episodes: 100
 
