@@ -38,8 +38,9 @@ class Agent:
     info: dict = dataclasses.field(default_factory=dict)
 
 
-def _load_sac_agent(env_dir: Path, seed_index: int = 0) -> Agent:
-    """Plain π_task (deterministic), the paper's "SAC" row."""
+def _load_sac_agent(env_dir: Path, seed_index: int | None = None) -> Agent:
+    """Plain π_task (deterministic), the paper's "SAC" row. seed_index None: the task stage's selected
+    seed (its eval.json "selected_seed" when it trained candidates; see load_policy)."""
     from tasrl_jax.policy import load_policy
 
     task = load_policy(env_dir / "task", seed_index=seed_index)
@@ -50,12 +51,13 @@ def _load_sac_agent(env_dir: Path, seed_index: int = 0) -> Agent:
         correct=None,
         params={"task": task.params},
         env_name=task.env_name,
-        info={"task": str(task.path)},
+        info={"task": str(task.path), "task_seed": task.seed_index},
     )
 
 
-def _load_tasrl_agent(env_dir: Path, seed_index: int = 0, threshold: float | None = None) -> Agent:
-    """π_task (deterministic) wrapped in the TAS-RL shield (Algorithm 2; π_safe samples)."""
+def _load_tasrl_agent(env_dir: Path, seed_index: int | None = None, threshold: float | None = None) -> Agent:
+    """π_task (deterministic, the selected seed when seed_index is None) wrapped in the TAS-RL shield
+    (Algorithm 2; π_safe samples)."""
     from tasrl_jax.policy import load_policy
     from tasrl_jax.shield import load_shield
 
@@ -75,7 +77,8 @@ def _load_tasrl_agent(env_dir: Path, seed_index: int = 0, threshold: float | Non
         correct=correct,
         params={"task": task.params, "shield": shield.params, "threshold": jnp.float32(shield.threshold)},
         env_name=task.env_name,
-        info={"task": str(task.path), "threshold": shield.threshold, "threshold_source": shield.threshold_source},
+        info={"task": str(task.path), "task_seed": task.seed_index, "threshold": shield.threshold,
+              "threshold_source": shield.threshold_source},
     )
 
 
@@ -109,9 +112,10 @@ def available_agents(env_dir) -> tuple[str, ...]:
     return tuple(found)
 
 
-def load_agent(env_dir, name: str, seed_index: int = 0, **options) -> Agent:
+def load_agent(env_dir, name: str, seed_index: int | None = None, **options) -> Agent:
     """The agent `name` trained under `env_dir`; ValueError for an unknown name, FileNotFoundError
-    (naming the folder and what exists) for a missing run."""
+    (naming the folder and what exists) for a missing run. seed_index None: each run's selected seed
+    (π_task's eval.json "selected_seed"; seed 0 of a baseline run)."""
     _register_baselines()
     if name not in AGENT_LOADERS:
         raise ValueError(f"unknown algorithm {name!r}; known: {', '.join(AGENT_LOADERS)}")

@@ -288,3 +288,22 @@ def test_episodes_that_do_not_split_evenly_are_refused_by_name():
     mesh = types.SimpleNamespace(size=3)  # stands for a 3-device mesh (only its size is read)
     with pytest.raises(distributed.DeviceError, match="--episodes=100 does not divide evenly over --devices 3"):
         sweeps.make_study(NAV1, scripted_agent([1.0, 0.0]), fake_adversary([0.0, 0.0]), "policy", 100, mesh=mesh)
+
+
+def test_agents_use_the_task_stage_selected_seed(tiny_nav1_run, tmp_path):
+    """load_agent without a seed_index takes π_task's eval.json "selected_seed" (the candidate the stage
+    kept), not seed 0: pointing it at a seed the 1-seed run does not hold must fail by name."""
+    import shutil
+
+    from tasrl_jax.agents import load_agent
+
+    env_dir = tmp_path / "nav1"
+    shutil.copytree(tiny_nav1_run, env_dir)
+    assert load_agent(env_dir, "sac").info["task_seed"] == 0
+    evaluation = env_dir / "task" / "eval.json"
+    data = json.loads(evaluation.read_text()) if evaluation.exists() else {}
+    evaluation.write_text(json.dumps({**data, "selected_seed": 1}))
+    for name in ("sac", "tasrl"):
+        with pytest.raises(IndexError, match="seed_index 1 out of range"):
+            load_agent(env_dir, name)
+    assert load_agent(env_dir, "sac", seed_index=0).info["task_seed"] == 0

@@ -74,10 +74,11 @@ def load_baseline(run_dir, seed_index: int = 0, step: int | None = None) -> Load
     return LoadedBaseline(trainer, params, ckpt.read_meta(run_dir, step), algo, config)
 
 
-def _load_agent(algo: str, env_dir, seed_index: int = 0) -> agents.Agent:
+def _load_agent(algo: str, env_dir, seed_index: int | None = None) -> agents.Agent:
     run_dir = Path(env_dir) / algo
     if not run_dir.is_dir():
         raise FileNotFoundError(f"no run folder {run_dir}: run `python train.py --env <env> --algo {algo}`")
+    seed_index = 0 if seed_index is None else seed_index  # a baseline run keeps no selected seed
     trainer, params, meta, saved_algo, config = load_baseline(run_dir, seed_index)
     if saved_algo != algo:
         raise ckpt.CheckpointError(f"{run_dir} holds a {saved_algo!r} run, not {algo!r}")
