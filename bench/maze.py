@@ -20,7 +20,6 @@ import time
 import jax
 import jax.numpy as jnp
 
-from envs_mjx import maze_solver
 from envs_mjx.maze import make_maze
 
 
@@ -30,8 +29,7 @@ def device_name() -> str:
 
 
 def measure(backend: str, batch: int, unroll: int, repeats: int, max_seconds: float) -> dict:
-    maze_solver.SUBSTEP_UNROLL = unroll
-    env = make_maze(backend=backend)
+    env = make_maze(backend=backend, unroll=unroll)
     params = env.default_params()
     keys = jax.random.split(jax.random.PRNGKey(0), batch)
     _, state = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(keys, params)

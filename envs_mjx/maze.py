@@ -45,7 +45,7 @@ because the impact transient and the creep of a tool pressed against a wall whil
 depend on the timestep. `make_maze(substeps=...)` builds such a variant for speed studies only.
 
 Two backends step this model. "fused" (default) is `envs_mjx.maze_solver`: the same MuJoCo equations
-written out for the two dofs, ~25x faster than MJX on a CPU, equal to MJX's `mjx.forward` to float32
+written out for the two dofs, 9-26x faster than MJX on a CPU (bench/RESULTS.md), equal to MJX's `mjx.forward` to float32
 rounding, with the walls exact in float32 and a compensated position. "mjx" runs `mjx.step`.
 
 Measured against the cylinder reference with exact contact detection (tests/test_maze.py,
@@ -201,9 +201,7 @@ def wall_distance(pos: jax.Array) -> jax.Array:
     the physics never produces) counts as distance 0 to that box.
     """
     pos = jnp.asarray(pos, jnp.float32)
-    walls = tuple(map(jnp.asarray, WALLS_SPLIT))
-    radius = tuple(map(jnp.asarray, RADIUS_SPLIT))
-    dist, _ = maze_solver.contacts(pos, jnp.zeros_like(pos), walls, radius)
+    dist, _ = maze_solver.contacts(pos, jnp.zeros_like(pos), WALLS_SPLIT, RADIUS_SPLIT)
     return jnp.min(dist, axis=-1)
 
 
@@ -229,7 +227,7 @@ class Maze(Env):
     BACKENDS = ("fused", "mjx")
 
     def __init__(self, substeps: int = SUBSTEPS, backend: str = "fused", iterations: int = SOLVER_ITERATIONS,
-                 ls_iterations: int = LS_ITERATIONS, tool_spheres: int = TOOL_SPHERES):
+                 ls_iterations: int = LS_ITERATIONS, tool_spheres: int = TOOL_SPHERES, unroll: int = 1):
         if backend not in self.BACKENDS:
             raise ValueError(f"unknown maze backend {backend!r}; choose one of {', '.join(self.BACKENDS)}")
         if backend == "fused" and tool_spheres != TOOL_SPHERES:
@@ -237,6 +235,7 @@ class Maze(Env):
                              "needs backend='mjx'")
         self.substeps = int(substeps)
         self.backend = backend
+        self.unroll = int(unroll)  # fused backend: substeps per loop iteration (maze_solver.simulate)
         self.action_low = -MAX_ACTION * np.ones(2, np.float32)
         self.action_high = MAX_ACTION * np.ones(2, np.float32)
         self.goal = GOAL
@@ -282,11 +281,10 @@ class Maze(Env):
     def simulate(self, qpos: jax.Array, action: jax.Array, params: MazeParams) -> jax.Array:
         """qpos after `substeps` steps (1 s) from rest at qpos with control `action` (no gating)."""
         if self.backend == "fused":
-            model = dict(self._fused_model, walls=tuple(map(jnp.asarray, WALLS_SPLIT)),
-                         radius=tuple(map(jnp.asarray, RADIUS_SPLIT)))
             force = GEAR * jnp.asarray(action, jnp.float32)
             damping = jnp.asarray(params.damping, jnp.float32)
-            return maze_solver.simulate(jnp.asarray(qpos, jnp.float32), force, damping, self.substeps, **model)
+            return maze_solver.simulate(jnp.asarray(qpos, jnp.float32), force, damping, self.substeps,
+                                        self.unroll, **self._fused_model)
         return self.simulate_mjx(qpos, action, params)
 
     def simulate_mjx(self, qpos: jax.Array, action: jax.Array, params: MazeParams) -> jax.Array:
@@ -319,8 +317,8 @@ class Maze(Env):
 
 
 def make_maze(**kwargs) -> Maze:
-    """The maze env; kwargs: backend ("fused", default, or "mjx"); substeps, iterations, ls_iterations and
-    tool_spheres only for speed / accuracy studies."""
+    """The maze env; kwargs: backend ("fused", default, or "mjx"); substeps, iterations, ls_iterations,
+    tool_spheres and unroll only for speed / accuracy studies."""
     return Maze(**kwargs)
 
 

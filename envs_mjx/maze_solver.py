@@ -2,8 +2,9 @@
 
 Why: MJX runs the general pipeline (collision of every geom pair, a dense constraint problem, a
 Newton solve with while loops) 500 times per env step; for this model almost all of that is zeros.
-Written out, one substep is a few hundred flops and the maze runs ~100x faster (docs/maze.md), with
-the same result as the MJX model (`envs_mjx.maze.mjx_xml`) to float32 rounding (tests/test_maze.py).
+Written out, one substep is a few hundred flops and the maze runs 9-26x faster than MJX on the CPU
+(22x at 256 envs, bench/RESULTS.md), with the same result as the MJX model (`envs_mjx.maze.mjx_xml`) to
+float32 rounding (tests/test_maze_solver.py).
 
 The model (see envs_mjx.maze): a tool of mass m on slide joints x, y (mass matrix m·I, joint damping c,
 motor gear g), two coincident spheres of radius r, eight walls (four outer planes, four inner boxes),
@@ -48,7 +49,6 @@ ROW_N = np.array([1.0, 1.0, 1.0], np.float32)
 ROW_S = np.array([FRICTION, -FRICTION, 0.0], np.float32)
 ROW_WEIGHT = np.array([2.0, 2.0, 4.0], np.float32)
 NEWTON_ITERATIONS = 3  # 2 already converge on a 2048-pair wall-rich sample (to 7e-9); 1 does not
-SUBSTEP_UNROLL = 1  # see simulate
 MAX_CONTACTS = 2  # walls that can touch the tool at once (see constraint_rows)
 
 
@@ -180,16 +180,15 @@ def substep(q, q_low, v, force, damping, *, mass, walls, radius, invweight, time
     return q_new, increment - (q_new - q), v
 
 
-def simulate(q, force, damping, substeps: int, unroll: int | None = None, **model):
+def simulate(q, force, damping, substeps: int, unroll: int = 1, **model):
     """q after `substeps` substeps from rest under a constant generalised force (one env step).
 
-    unroll: substeps per loop iteration (default SUBSTEP_UNROLL); on a GPU a larger one fuses more of
-    the 500 substeps into one kernel (bench/maze.py), with the same arithmetic.
+    unroll: substeps per loop iteration; on a GPU a larger one may fuse more of the 500 substeps into
+    one kernel (bench/maze.py measures it), with the same arithmetic.
     """
 
     def body(_, state):
         return substep(*state, force, damping, **model)
 
-    unroll = SUBSTEP_UNROLL if unroll is None else int(unroll)
     q, q_low, _ = jax.lax.fori_loop(0, substeps, body, (q, jnp.zeros_like(q), jnp.zeros_like(q)), unroll=unroll)
     return q + q_low

@@ -70,7 +70,7 @@ def test_solve_satisfies_the_optimality_condition():
 def test_no_contact_means_free_flight():
     """Away from the walls a substep is MuJoCo's Euler with implicit damping: v' = (m v + h f) / (m + h c)."""
     env = make_maze()
-    model = {k: (tuple(map(jnp.asarray, v)) if isinstance(v, tuple) else v) for k, v in env._fused_model.items()}
+    model = env._fused_model
     q, v, f, c = jnp.array([0.0, 0.0]), jnp.array([0.01, -0.02]), jnp.array([0.004, 0.001]), 0.01
     q1, low, v1 = maze_solver.substep(q, jnp.zeros(2), v, f, c, **model)
     m, h = model["mass"], model["timestep"]
@@ -87,11 +87,9 @@ def test_contact_distance_and_normal_are_exact():
     dx = np.maximum(np.maximum(w[:, 0] - x, x - w[:, 1]), 0.0)
     dy = np.maximum(np.maximum(w[:, 2] - y, y - w[:, 3]), 0.0)
     expected = np.sqrt(dx * dx + dy * dy) - TOOL_RADIUS
-    walls = tuple(map(jnp.asarray, maze.WALLS_SPLIT))
-    radius = tuple(map(jnp.asarray, maze.RADIUS_SPLIT))
     hi = jnp.asarray(pts, jnp.float32)
     low = jnp.asarray(pts - np.asarray(hi, np.float64), jnp.float32)
-    dist, normal = maze_solver.contacts(hi, low, walls, radius)
+    dist, normal = maze_solver.contacts(hi, low, maze.WALLS_SPLIT, maze.RADIUS_SPLIT)
     dist = np.asarray(dist, np.float64)
     near = expected < 0.01  # near a wall: float64-like accuracy; far away float32 rounding of ~0.5
     np.testing.assert_allclose(dist[near], expected[near], atol=1e-8)
@@ -133,7 +131,7 @@ def test_one_substep_equals_mjx():
         d = env._mjx_data.replace(qpos=q, qvel=v, ctrl=u)
         return mjx.forward(env.mjx_model, d).qacc
 
-    model = {k: (tuple(map(jnp.asarray, v)) if isinstance(v, tuple) else v) for k, v in env._fused_model.items()}
+    model = env._fused_model
 
     def fused_qacc(q, v, u):
         a0 = (GEAR * u - maze.DAMPING * v) / model["mass"]
