@@ -193,6 +193,39 @@ def test_rejection_sampling_picks_the_first_safe_sample_else_the_least_risky():
     np.testing.assert_array_equal(any_safe, [True, False])
 
 
+def test_staged_rejection_sampling_equals_the_dense_choice_over_all_candidates():
+    """rejection_sample evaluates the other candidates only for rows whose first one is unsafe, a few rows
+    at a time: the result must equal rejection_index over every candidate's risk, whatever the mix."""
+    key_a, key_b = jax.random.split(jax.random.PRNGKey(3))
+    for rows, num in ((37, 5), (64, 100), (3, 1)):
+        candidates = jax.random.uniform(key_a, (rows, num, 2))
+        # every row with a risky first candidate in one batch, about half in another
+        for first in (jnp.full((rows,), 0.9), jax.random.uniform(key_b, (rows,))):
+            candidates = candidates.at[:, 0, 0].set(first)
+            action, risk, any_safe = rejection_sample(ActionRisk, None, jnp.zeros((rows, 2)), candidates, 0.3)
+            index = rejection_index(candidates[..., 0], 0.3)
+            np.testing.assert_array_equal(action, candidates[jnp.arange(rows), index])
+            np.testing.assert_array_equal(risk, candidates[jnp.arange(rows), index, 0])
+            np.testing.assert_array_equal(any_safe, jnp.any(candidates[..., 0] <= 0.3, axis=-1))
+    # under vmap (the sweeps batch grid points around it) the rows of each point are chosen alike
+    batched = jax.vmap(lambda c: rejection_sample(ActionRisk, None, jnp.zeros((8, 2)), c, 0.3)[0])
+    stacked = jax.random.uniform(key_b, (4, 8, 6, 2))
+    expected = [c[jnp.arange(8), rejection_index(c[..., 0], 0.3)] for c in stacked]
+    np.testing.assert_array_equal(batched(stacked), jnp.stack(expected))
+
+
+def test_sample_many_draws_what_sample_draws_on_repeated_observations():
+    trainer = probe_trainer("sqrl")
+    state = trainer.init_training_state(jax.random.PRNGKey(0))
+    obs = jax.random.normal(jax.random.PRNGKey(1), (5, trainer.networks.observation_size))
+    key = jax.random.PRNGKey(2)
+    many, many_log_prob = trainer.networks.sample_many(state.policy_params, obs, key, 7)
+    repeated, repeated_log_prob = trainer.networks.sample(state.policy_params, jnp.repeat(obs[:, None], 7, axis=1), key)
+    assert many.shape == (5, 7, trainer.networks.action_size)
+    np.testing.assert_allclose(many, repeated, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(many_log_prob, repeated_log_prob, rtol=1e-5, atol=1e-5)
+
+
 def test_sqrl_propose_keeps_the_mode_when_safe_and_filters_when_not():
     trainer = probe_trainer("sqrl")
     state = trainer.init_training_state(jax.random.PRNGKey(0))

@@ -84,13 +84,44 @@ def rejection_index(risks: jax.Array, threshold) -> jax.Array:
 
 
 def rejection_sample(networks: BaselineNetworks, risk_params, obs: jax.Array, candidates: jax.Array, threshold):
-    """(action (B, A), its risk (B,), any_safe (B,)) chosen from candidates (B, N, A) by rejection_index."""
+    """(action (B, A), its risk (B,), any_safe (B,)) chosen from candidates (B, N, A) by rejection_index.
+
+    Rejection sampling stops at the first safe candidate, and the first one (π's mode in evaluation)
+    usually is safe; so Q_risk is evaluated on candidate 0 of every row first, and on the other N − 1
+    only for the rows where it was not, gathered B/8 rows at a time. The choice is exactly
+    rejection_index over all N risks; the cost is ~1/N of evaluating them all when few rows need more.
+    """
     num = candidates.shape[-2]
-    risks = networks.risk(risk_params, jnp.repeat(obs[..., None, :], num, axis=-2), candidates)  # (B, N)
-    index = rejection_index(risks, threshold)
-    action = jnp.take_along_axis(candidates, index[..., None, None], axis=-2)[..., 0, :]
-    risk = jnp.take_along_axis(risks, index[..., None], axis=-1)[..., 0]
-    return action, risk, jnp.any(risks <= threshold, axis=-1)
+    lead = obs.shape[:-1]
+    obs = obs.reshape((-1, obs.shape[-1]))
+    candidates = candidates.reshape((-1,) + candidates.shape[-2:])
+    rows = obs.shape[0]
+    first_risk = networks.risk(risk_params, obs, candidates[:, 0])  # (B,)
+    group = max(1, -(-rows // 8))
+
+    def more(carry):
+        return jnp.any(carry[0])
+
+    def resolve(carry):
+        need, index, risk = carry
+        picked = jnp.nonzero(need, size=group, fill_value=rows)[0]  # (group,); rows = padding, dropped
+        safe = jnp.minimum(picked, rows - 1)
+        rest = networks.risk(risk_params, jnp.repeat(obs[safe][:, None, :], num - 1, axis=1), candidates[safe, 1:])
+        risks = jnp.concatenate([first_risk[safe][:, None], rest], axis=1)  # (group, N)
+        choice = rejection_index(risks, threshold)
+        chosen_risk = jnp.take_along_axis(risks, choice[:, None], axis=1)[:, 0]
+        return (need.at[picked].set(False, mode="drop"), index.at[picked].set(choice, mode="drop"),
+                risk.at[picked].set(chosen_risk, mode="drop"))
+
+    need = first_risk > threshold
+    index = jnp.zeros((rows,), jnp.int32)
+    if num > 1:
+        _, index, risk = jax.lax.while_loop(more, resolve, (need, index, first_risk))
+    else:
+        risk = first_risk
+    action = jnp.take_along_axis(candidates, index[:, None, None], axis=1)[:, 0, :]
+    any_safe = risk <= threshold
+    return action.reshape(lead + action.shape[-1:]), risk.reshape(lead), any_safe.reshape(lead)
 
 
 def recovery_switch(risk: jax.Array, task_action: jax.Array, recovery_action: jax.Array, threshold):

@@ -128,8 +128,7 @@ def make_act_fns(algo: str, networks: BaselineNetworks, config: BaselinesConfig)
 
 def _candidates(sac, policy_params, obs, key, num: int, include_mode: bool) -> jax.Array:
     """(B, num, A) actions of π: `num` samples, the first replaced by the mode if include_mode."""
-    many_obs = jnp.repeat(obs[..., None, :], num, axis=-2)
-    samples = sac.sample(policy_params, many_obs, key)[0]
+    samples = sac.sample_many(policy_params, obs, key, num)[0]
     if include_mode:
         samples = samples.at[..., 0, :].set(sac.mode(policy_params, obs))
     return samples

@@ -50,6 +50,15 @@ class SACNetworks:
         mean, log_std = self.policy_module.apply(policy_params, obs)
         return squashed_gaussian_sample(key, mean, log_std, self.action_low, self.action_high)
 
+    def sample_many(self, policy_params, obs: jax.Array, key: jax.Array, num: int) -> tuple[jax.Array, jax.Array]:
+        """`num` samples per state, (B, num, A) and (B, num), from one pass of the policy network: the
+        same draws as `sample` on the observations repeated `num` times, at 1/num of its cost."""
+        mean, log_std = self.policy_module.apply(policy_params, obs)
+        shape = mean.shape[:-1] + (num,) + mean.shape[-1:]
+        mean = jnp.broadcast_to(mean[..., None, :], shape)
+        log_std = jnp.broadcast_to(log_std[..., None, :], shape)
+        return squashed_gaussian_sample(key, mean, log_std, self.action_low, self.action_high)
+
     def mode(self, policy_params, obs: jax.Array) -> jax.Array:
         mean, _ = self.policy_module.apply(policy_params, obs)
         return squashed_gaussian_mode(mean, self.action_low, self.action_high)
