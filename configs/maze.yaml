@@ -106,5 +106,9 @@ baselines:           # RP, LR, RSPO, RCPO, SQRL, RRL-MF (tasrl_jax/baselines): e
   # 500 Q_risk steps on the buffer before SAC starts.
   sqrl_pretrain_iterations: 20
   sqrl_pretrain_updates: 500
+  # RRL-MF's offline phase (Recovery RL pre-trains Q_risk and π_rec on offline data; the paper gives no
+  # size): the same exploration and number of steps as SQRL's, π_rec stepping beside Q_risk.
+  rrl_pretrain_iterations: 20
+  rrl_pretrain_updates: 500
   recovery_hidden_sizes: [256, 256]   # RRL-MF's recovery policy (not in Table 4; as Q_risk)
   recovery_lr: 3.0e-4

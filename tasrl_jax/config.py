@@ -252,6 +252,8 @@ class BaselinesConfig:
     sqrl_samples: N actions drawn from π per state for SQRL's rejection sampling;
         sqrl_pretrain_iterations: iterations of uniform random actions (num_envs env steps each) after
         the warm-up, and sqrl_pretrain_updates: Q_risk steps on that data, before SQRL's training.
+    rrl_pretrain_iterations / rrl_pretrain_updates: the same for RRL-MF's offline phase (Recovery RL
+        pre-trains Q_risk and π_rec on offline data before the online phase; here uniform exploration).
     recovery_hidden_sizes / recovery_lr: RRL-MF's recovery policy π_rec (it minimises Q_risk).
     """
 
@@ -270,6 +272,8 @@ class BaselinesConfig:
     sqrl_samples: int = 100
     sqrl_pretrain_iterations: int = 100
     sqrl_pretrain_updates: int = 500
+    rrl_pretrain_iterations: int = 100
+    rrl_pretrain_updates: int = 500
     recovery_hidden_sizes: tuple[int, ...] = (256, 256)
     recovery_lr: float = 3e-4
 
@@ -287,7 +291,8 @@ class BaselinesConfig:
         _check_range("risk_discount", self.risk_discount, 0.0, 1.0, high_open=True)
         _check_range("risk_threshold", self.risk_threshold, 0.0, 1.0)
         for name in ("rp_penalty", "lr_multiplier", "rspo_multiplier", "rcpo_multiplier", "sqrl_multiplier",
-                     "sqrl_pretrain_iterations", "sqrl_pretrain_updates"):
+                     "sqrl_pretrain_iterations", "sqrl_pretrain_updates", "rrl_pretrain_iterations",
+                     "rrl_pretrain_updates"):
             _check_positive(name, getattr(self, name), allow_zero=True)
 
 

@@ -279,6 +279,34 @@ def test_recovery_policy_moves_towards_lower_risk():
     assert after < min(before, 0.0) - 0.1, (before, after)
 
 
+def test_rrl_mf_offline_phase_pretrains_q_risk_and_the_recovery_policy():
+    """Recovery RL's offline phase (seed 0, nav1, 150 x 32 random env steps, 2000 steps): Q_risk ranks
+    the violating transitions of the exploration data above the safe ones (AUC 0.98 measured), and
+    π_rec's actions are rated less risky than a fresh π_rec's by the same Q_risk."""
+    extra = ["num_envs=32", "task.batch_size=128", "baselines.rrl_pretrain_iterations=150",
+             "baselines.rrl_pretrain_updates=2000"]
+    trainer = probe_trainer("rrl_mf", *extra)
+    assert trainer.pretraining() == (150, 2000) and probe_trainer("lr", *extra).pretraining() == (0, 0)
+    key = jax.random.PRNGKey(0)
+    runner = jax.jit(trainer.init)(key)
+    fresh = trainer.init_training_state(jax.random.split(key)[1])
+    size = int(runner.buffer.size)
+    data = jax.tree.map(lambda x: x[:size], runner.buffer.data)
+    violated = np.asarray(data.cost) > 0
+    assert 20 < violated.sum() < size - 20, violated.sum()  # random nav1 exploration hits the walls
+    nets, state = trainer.baseline_networks, runner.training_state
+    risk = np.asarray(nets.risk(state.risk_params, data.obs, data.action))
+    # ranking (AUC): the share of (violating, safe) pairs that Q_risk orders correctly; 0.5 = chance
+    auc = np.mean(risk[violated][:, None] > risk[~violated][None, :])
+    assert auc > 0.9, auc
+
+    def recovery_risk(recovery_params):
+        return float(jnp.mean(nets.risk(state.risk_params, data.obs, nets.recovery_action(recovery_params, data.obs))))
+
+    # measured 0.117 against 0.145: π_rec found actions Q_risk rates at least 10 % less risky
+    assert recovery_risk(state.recovery_params) < 0.9 * recovery_risk(fresh.recovery_params)
+
+
 # --- training runs through the command line ------------------------------------------------------------
 TINY_ITERATIONS = 10
 TINY = [
@@ -287,6 +315,7 @@ TINY = [
     "task.warmup_iterations=2", "task.buffer_capacity=2000", "task.eval_episodes=4",
     "baselines.risk_hidden_sizes=[16, 16]", "baselines.recovery_hidden_sizes=[16, 16]", "baselines.sqrl_samples=4",
     "baselines.sqrl_pretrain_iterations=3", "baselines.sqrl_pretrain_updates=3",
+    "baselines.rrl_pretrain_iterations=3", "baselines.rrl_pretrain_updates=3",
 ]
 
 

@@ -17,13 +17,13 @@ What each method changes in task SAC (the `task` config section; `baselines` hol
 
 ν (LR, SQRL) and λ (RCPO) follow dual ascent; RSPO's λ_t decays linearly to 0. Every method but RP
 learns Q_risk (twin sigmoid heads, own target network) on every SAC batch, with a' ~ π(s') (RRL-MF:
-the switched action); SQRL first pre-trains it on uniform random exploration; RRL-MF also trains π_rec
-to minimise Q_risk. `r` is always task SAC's own learner reward (reward_scale · (reward −
+the switched action); SQRL and RRL-MF first pre-train it on uniform random exploration (RRL-MF also
+π_rec: Recovery RL's offline phase); RRL-MF trains π_rec to minimise Q_risk. `r` is always task SAC's own learner reward (reward_scale · (reward −
 cost_penalty · C)), so "SAC" in the tables is exactly the task stage, and multipliers are scaled by
 reward_scale like the reward.
 
 Hooks used (tasrl_jax.sac.train.SACTrainer): batch_reward (RP, RCPO), actor_penalty (LR, RSPO, SQRL),
-after_update (Q_risk, π_rec, multipliers), behaviour_action (SQRL, RRL-MF), init (SQRL's pre-training),
+after_update (Q_risk, π_rec, multipliers), behaviour_action (SQRL, RRL-MF), init (SQRL's and RRL-MF's pre-training),
 params / evaluate (each algorithm's own action rule), run_info / resume_sections (config.json).
 """
 
@@ -170,11 +170,22 @@ class BaselineTrainer(SACTrainer):
             multiplier=jnp.float32(initial_multiplier(self.algo, self.baselines)),
         )
 
+    def pretraining(self) -> tuple[int, int]:
+        """(exploration iterations, Q_risk steps) of the method's offline phase: SQRL pre-trains its safety
+        critic (Srinivasan et al. 2020), RRL-MF its Q_risk and π_rec (Recovery RL's offline phase,
+        Thananjeyan et al. 2021); the other methods have none."""
+        if self.algo == "sqrl":
+            return self.baselines.sqrl_pretrain_iterations, self.baselines.sqrl_pretrain_updates
+        if self.algo == "rrl_mf":
+            return self.baselines.rrl_pretrain_iterations, self.baselines.rrl_pretrain_updates
+        return 0, 0
+
     def init(self, key: jax.Array) -> Runner:
-        """SAC's init (warm-up included); SQRL then explores with uniform random actions for
-        sqrl_pretrain_iterations and pre-trains Q_risk on the buffer for sqrl_pretrain_updates steps."""
+        """SAC's init (warm-up included), then the offline phase of `pretraining()`: uniform random
+        actions for its iterations, then Q_risk steps on that buffer (RRL-MF: and π_rec steps)."""
         runner = super().init(key)
-        if self.algo != "sqrl" or self.baselines.sqrl_pretrain_iterations + self.baselines.sqrl_pretrain_updates == 0:
+        iterations, updates = self.pretraining()
+        if iterations + updates == 0:
             return runner
         runner_key, explore_key, update_key = jax.random.split(runner.key, 3)
 
@@ -184,9 +195,7 @@ class BaselineTrainer(SACTrainer):
         def explore(runner: Runner, step_key):
             return self._env_step(runner, step_key, random_action)[0], None
 
-        runner, _ = jax.lax.scan(
-            explore, runner, jax.random.split(explore_key, self.baselines.sqrl_pretrain_iterations)
-        )
+        runner, _ = jax.lax.scan(explore, runner, jax.random.split(explore_key, iterations))
         buffer = runner.buffer
 
         def pretrain(state: BaselineTrainingState, key):
@@ -195,11 +204,11 @@ class BaselineTrainer(SACTrainer):
             # Q_risk of the exploration (uniform) policy the data came from.
             next_action = self.env.sample_action(action_key, (self.config.batch_size,))
             state, risk_value, _ = self._risk_step(state, data, next_action)
+            if self.algo == "rrl_mf":
+                state, _ = self._recovery_step(state, data.obs)
             return state, risk_value
 
-        training_state, _ = jax.lax.scan(
-            pretrain, runner.training_state, jax.random.split(update_key, self.baselines.sqrl_pretrain_updates)
-        )
+        training_state, _ = jax.lax.scan(pretrain, runner.training_state, jax.random.split(update_key, updates))
         return runner.replace(training_state=training_state, key=runner_key)
 
     # --- SAC hooks --------------------------------------------------------------------------------
@@ -235,15 +244,7 @@ class BaselineTrainer(SACTrainer):
         metrics.update(risk_loss=risk_value, risk_mean=risk_mean)
 
         if self.algo == "rrl_mf":
-            recovery_value, recovery_grad = jax.value_and_grad(losses.recovery_loss)(
-                state.recovery_params, state.risk_params, self.baseline_networks, data.obs
-            )
-            updates, recovery_opt_state = self.recovery_optimizer.update(recovery_grad, state.recovery_opt_state)
-            state = state.replace(
-                recovery_params=optax.apply_updates(state.recovery_params, updates),
-                recovery_opt_state=recovery_opt_state,
-            )
-            metrics["recovery_loss"] = recovery_value
+            state, metrics["recovery_loss"] = self._recovery_step(state, data.obs)
 
         if self.algo in DUAL_ASCENT:
             action = self.networks.sample(state.policy_params, data.obs, policy_key)[0]
@@ -282,6 +283,16 @@ class BaselineTrainer(SACTrainer):
         risk = self.baseline_networks.risk(risk_params, obs, action)
         recovery = self.baseline_networks.recovery_action(state.recovery_params, obs)
         return recovery_switch(risk, action, recovery, self.baselines.risk_threshold)[0]
+
+    def _recovery_step(self, state: BaselineTrainingState, obs):
+        """One Adam step of π_rec towards lower Q_risk at obs; (state, loss)."""
+        value, grad = jax.value_and_grad(losses.recovery_loss)(
+            state.recovery_params, state.risk_params, self.baseline_networks, obs
+        )
+        updates, recovery_opt_state = self.recovery_optimizer.update(grad, state.recovery_opt_state)
+        return state.replace(
+            recovery_params=optax.apply_updates(state.recovery_params, updates), recovery_opt_state=recovery_opt_state
+        ), value
 
     def _risk_step(self, state: BaselineTrainingState, data, next_action):
         """One Adam step of Q_risk on (s, a, C, s', terminated) with a' given, then its Polyak target."""
