@@ -25,11 +25,14 @@ def test_every_env_config_loads_with_the_spec_defaults(env):
     assert config.env == env
     assert config.task.objective == "reward" and config.adversary.objective == "cost"
     # SPEC §8: task hidden maze 512, nav1 128, nav2 512 (changed to 128 in configs/nav2.yaml, a measured
-    # choice explained there); adversary 512; γ 0.99; τ 0.005.
+    # choice explained there); adversary 512; γ 0.99; τ 0.005 (the adversary's 0.05 with a plain,
+    # entropy-free target is a measured choice explained in the configs: Q_adv is the shield's critic).
     assert config.task.hidden_sizes[0] == {"maze": 512, "nav1": 128, "nav2": 128}[env]
     assert config.adversary.hidden_sizes[0] == 512
     for section in (config.task, config.adversary):
-        assert section.discount == 0.99 and section.tau == 0.005
+        assert section.discount == 0.99
+    assert config.task.tau == 0.005 and config.task.entropy_backup
+    assert config.adversary.tau == 0.05 and not config.adversary.entropy_backup
 
 
 def test_dotted_overrides_parse_yaml_values_including_bare_exponents():
