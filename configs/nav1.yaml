@@ -71,6 +71,13 @@ adversary:           # π_adv, Q_adv: SAC on the cost C (1 on a violation)
   # (paper 0.8; docs/results.md, 'calibrated Q_adv').
   tau: 0.05
   entropy_backup: false
+  # Added: half the adversary's training episodes start anywhere in the free space (evaluation ones at
+  # the real start). From the start pi_adv always heads for the same wall, so a Q_adv trained on its
+  # path alone knows nothing of the others: seed 0 rated every action at (-50, 4), next to the upper
+  # wall, 0.52-0.57, pi_safe minimising it ran into that wall in every episode (safety ratio 0.00,
+  # 15 iterations). With these starts pi_adv heads for the nearest wall, Q_adv is 0.9-1.1 beside
+  # both, and seeds 0 and 1 gave 0 shielded violations at AAA 0 % and 100 % (docs/results.md).
+  exploring_starts: 0.5
   buffer_capacity: 200000
   num_iterations: 400        # 52k env steps, 1600 updates
   warmup_iterations: 10
