@@ -70,15 +70,10 @@ adversary:           # π_adv, Q_adv: SAC on the cost C (1 on a violation)
   batch_size: 256            # changed from 64: see task
   updates_per_iteration: 2   # the 512-wide critics cost ~4x the task's per update on the CPU
   discount: 0.99             # SPEC §8
-  # Changed (Q_adv is the shield's critic, read against T_shield): tau 0.05 instead of SPEC's 0.005,
-  # and no entropy bonus in the critic's target (entropy_backup below), so that Q_adv is pi_adv's
-  # discounted violation probability, fitted within this run's few thousand updates. With tau 0.005
-  # a bootstrap step takes ~200 updates to reach the target: after nav1's 800 updates Q_adv along
-  # pi_adv's own 4-step path into the wall read -2.2 ... 0.6 (true ~0.97 ... 1); with these two
-  # changes it reads 0.67 -> 1.03 along an 18-step path and the threshold rule picks 0.83 on nav1
-  # (paper 0.8; docs/results.md, 'calibrated Q_adv').
-  tau: 0.05
-  entropy_backup: false
+  # SPEC §8. Kept here, unlike nav1 and the maze (tau 0.05, entropy-free target): on nav2 that change
+  # left 3 of 4 adversary candidates at <= 50 % violations and the kept one's Q_adv at -1.0 ... -0.4
+  # along its own violating path (seed 0, CPU; docs/results.md).
+  tau: 0.005
   buffer_capacity: 200000
   # The obstacle is 20 units from the start and C is 0 until the agent first reaches it, so the
   # adversary explores blind (uniform random actions only rarely get there). With 600 iterations one

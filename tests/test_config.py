@@ -32,7 +32,9 @@ def test_every_env_config_loads_with_the_spec_defaults(env):
     for section in (config.task, config.adversary):
         assert section.discount == 0.99
     assert config.task.tau == 0.005 and config.task.entropy_backup
-    assert config.adversary.tau == 0.05 and not config.adversary.entropy_backup
+    calibrated = env != "nav2"  # nav2 keeps SAC's defaults (its config says why)
+    assert config.adversary.tau == (0.05 if calibrated else 0.005)
+    assert config.adversary.entropy_backup is not calibrated
 
 
 def test_dotted_overrides_parse_yaml_values_including_bare_exponents():
