@@ -76,7 +76,7 @@ adversary:           # π_adv, Q_adv: SAC on the cost C (1 on a violation)
   # path alone knows nothing of the others: seed 0 rated every action at (-50, 4), next to the upper
   # wall, 0.52-0.57, pi_safe minimising it ran into that wall in every episode (safety ratio 0.00,
   # 15 iterations). With these starts pi_adv heads for the nearest wall, Q_adv is 0.9-1.1 beside
-  # both, and seeds 0 and 1 gave 0 shielded violations at AAA 0 % and 100 % (docs/results.md).
+  # both, and seeds 0, 1 and 2 gave 0 shielded violations at AAA 0 % and 100 % (docs/results.md).
   exploring_starts: 0.5
   buffer_capacity: 200000
   num_iterations: 400        # 52k env steps, 1600 updates
