@@ -50,13 +50,9 @@ adversary:           # π_adv, Q_adv: SAC on the cost C (1 on a violation)
   batch_size: 256
   updates_per_iteration: 4   # changed from 2 with tau: twice the critic steps for the same env steps
   discount: 0.99
-  # Changed (Q_adv is the shield's critic, read against T_shield): tau 0.05 instead of SPEC's 0.005,
-  # and no entropy bonus in the critic's target (entropy_backup below), so that Q_adv is pi_adv's
-  # discounted violation probability, fitted within this run's few thousand updates. With tau 0.005
-  # a bootstrap step takes ~200 updates to reach the target: after nav1's 800 updates Q_adv along
-  # pi_adv's own 4-step path into the wall read -2.2 ... 0.6 (true ~0.97 ... 1); with these two
-  # changes it reads 0.67 -> 1.03 along an 18-step path and the threshold rule picks 0.83 on nav1
-  # (paper 0.8; docs/results.md, 'calibrated Q_adv').
+  # Changed, as configs/nav1.yaml explains: tau 0.05 and an entropy-free target, so Q_adv is pi_adv's
+  # discounted violation probability within the stage's budget (checked here: Q_adv along pi_adv's
+  # 6-step path into a wall 0.96 -> 1.00; docs/results.md).
   tau: 0.05
   entropy_backup: false
   buffer_capacity: 100000

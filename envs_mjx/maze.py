@@ -45,8 +45,8 @@ because the impact transient and the creep of a tool pressed against a wall whil
 depend on the timestep. `make_maze(substeps=...)` builds such a variant for speed studies only.
 
 Two backends step this model. "fused" (default) is `envs_mjx.maze_solver`: the same MuJoCo equations
-written out for the two dofs, 9-26x faster than MJX on a CPU (bench/RESULTS.md), equal to MJX's `mjx.forward` to float32
-rounding, with the walls exact in float32 and a compensated position. "mjx" runs `mjx.step`.
+written out for the two dofs, 9-26x faster than MJX on a CPU (bench/RESULTS.md), equal to MJX's
+`mjx.forward` to float32 rounding, with the walls exact in float32 and a compensated position. "mjx" runs `mjx.step`.
 
 Measured against the cylinder reference with exact contact detection (tests/test_maze.py,
 docs/maze.md): final position within 1e-3 and the same cost flag on 99.6 % of 12 288 fresh wall-rich

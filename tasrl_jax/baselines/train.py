@@ -18,13 +18,13 @@ What each method changes in task SAC (the `task` config section; `baselines` hol
 ν (LR, SQRL) and λ (RCPO) follow dual ascent; RSPO's λ_t decays linearly to 0. Every method but RP
 learns Q_risk (twin sigmoid heads, own target network) on every SAC batch, with a' ~ π(s') (RRL-MF:
 the switched action); SQRL and RRL-MF first pre-train it on uniform random exploration (RRL-MF also
-π_rec: Recovery RL's offline phase); RRL-MF trains π_rec to minimise Q_risk. `r` is always task SAC's own learner reward (reward_scale · (reward −
-cost_penalty · C)), so "SAC" in the tables is exactly the task stage, and multipliers are scaled by
-reward_scale like the reward.
+π_rec: Recovery RL's offline phase); RRL-MF trains π_rec to minimise Q_risk. `r` is always task SAC's
+own learner reward (reward_scale · (reward − cost_penalty · C)), so "SAC" in the tables is exactly the
+task stage, and multipliers are scaled by reward_scale like the reward.
 
 Hooks used (tasrl_jax.sac.train.SACTrainer): batch_reward (RP, RCPO), actor_penalty (LR, RSPO, SQRL),
-after_update (Q_risk, π_rec, multipliers), behaviour_action (SQRL, RRL-MF), init (SQRL's and RRL-MF's pre-training),
-params / evaluate (each algorithm's own action rule), run_info / resume_sections (config.json).
+after_update (Q_risk, π_rec, multipliers), behaviour_action (SQRL, RRL-MF), init (SQRL's and RRL-MF's
+pre-training), params / evaluate (each algorithm's own action rule), run_info / resume_sections (config.json).
 """
 
 from __future__ import annotations
