@@ -32,6 +32,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--episodes", type=int, default=100, help="episodes per grid point (default 100)")
     parser.add_argument("--seed", type=int, default=0, help="evaluation seed (recorded in the results)")
     parser.add_argument("--algos", nargs="+", default=None, help="algorithms (default: every trained one)")
+    parser.add_argument("--all-seeds", action="store_true",
+                        help="every training seed of each SAC / baseline run (train.py --seeds N), "
+                             "not only the selected one; the tables give one value per seed")
     parser.add_argument("--modes", nargs="+", default=["random", "aaa"], metavar="MODE",
                         help=f"perturbations, of {', '.join(MODES)} (default random aaa)")
     parser.add_argument("--rates", nargs="+", type=float, default=list(DEFAULT_RATES),
@@ -77,7 +80,8 @@ def main(argv: list[str] | None = None) -> int:
         for env_name in envs:
             if args.sweep:
                 result = run_sweep(args.sweep, env_name, args.runs, args.algos, args.modes, args.rates,
-                                   args.factors, args.thresholds, places, args.episodes, args.seed, mesh=mesh)
+                                   args.factors, args.thresholds, places, args.episodes, args.seed, mesh=mesh,
+                                   all_seeds=args.all_seeds)
                 if not distributed.is_primary():
                     continue  # one process writes the files
                 paths = write_results(result, args.out)

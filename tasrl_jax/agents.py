@@ -112,6 +112,23 @@ def available_agents(env_dir) -> tuple[str, ...]:
     return tuple(found)
 
 
+def trained_seeds(env_dir, name: str) -> tuple[int | None, ...]:
+    """The training seeds of `name`'s run under `env_dir` that a sweep can evaluate one by one: every
+    seed of a SAC or baseline run folder (the num_seeds its config.json records). TAS-RL is one
+    pipeline per folder (π_task's selected seed, one safety policy): (None,)."""
+    from tasrl_jax.checkpoint import load_config_dict
+
+    if name == "tasrl":
+        return (None,)
+    folder = Path(env_dir) / AGENT_RUN_DIRS.get(name, (name,))[0]
+    return tuple(range(int(load_config_dict(folder)["config"].get("num_seeds", 1))))
+
+
+def agent_seed(agent: Agent) -> int | None:
+    """The training seed an agent was loaded from (its π_task's seed for SAC and TAS-RL)."""
+    return agent.info.get("seed_index", agent.info.get("task_seed"))
+
+
 def load_agent(env_dir, name: str, seed_index: int | None = None, **options) -> Agent:
     """The agent `name` trained under `env_dir`; ValueError for an unknown name, FileNotFoundError
     (naming the folder and what exists) for a missing run. seed_index None: each run's selected seed

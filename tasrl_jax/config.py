@@ -73,6 +73,9 @@ class SACConfig:
     normalize_observations: divide observations by the env's `observation_scale` (its typical extent
         per dimension, e.g. maze (0.3, 0.3)) before either network, so inputs are O(1). Off by default;
         networks of a config with it on must be built with the env's scale (make_sac_networks checks).
+    critic_layer_norm: LayerNorm in every hidden layer of the twin critics (as in RLPD / REDQ-style
+        critics): it keeps Q from extrapolating far beyond its targets at actions and states the
+        buffer rarely holds (the maze's goal, one step from a wall whose crashes are valued -penalty).
     lr: Adam step size of policy and critics; alpha_lr: of the log temperature.
     candidates: seeds of this stage trained together (one vmap) when the run asks for fewer; the stage's
         policy is then the best of them by its own objective (eval.json "selected_seed": highest
@@ -103,6 +106,7 @@ class SACConfig:
     hidden_sizes: tuple[int, ...] = (256, 256)
     activation: str = "relu"
     normalize_observations: bool = False
+    critic_layer_norm: bool = False
     lr: float = 1e-4
     alpha_lr: float = 3e-4
     initial_alpha: float = 1.0

@@ -54,19 +54,24 @@ class MLP(nn.Module):
     """Dense layers of `hidden_sizes` with `activation` between them, then a linear `output_size`.
 
     The output layer starts with small weights (scale `output_scale` of the default init) so initial
-    policies are near their centre and initial critics near zero.
+    policies are near their centre and initial critics near zero. `layer_norm` normalises each hidden
+    layer before its activation, which bounds how far a critic extrapolates to inputs it never saw.
     """
 
     hidden_sizes: Sequence[int]
     output_size: int
     activation: str = "relu"
     output_scale: float = 1.0
+    layer_norm: bool = False
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         act = activation_fn(self.activation)
         for size in self.hidden_sizes:
-            x = act(nn.Dense(size)(x))
+            x = nn.Dense(size)(x)
+            if self.layer_norm:
+                x = nn.LayerNorm()(x)
+            x = act(x)
         init = nn.initializers.variance_scaling(self.output_scale**2 / 3.0, "fan_in", "uniform")
         return nn.Dense(self.output_size, kernel_init=init)(x)
 
@@ -176,6 +181,7 @@ class TwinQ(nn.Module):
     activation: str = "relu"
     num_critics: int = 2
     observation_scale: Sequence[float] | None = None  # obs (not actions) are divided by it first
+    layer_norm: bool = False  # LayerNorm in every hidden layer (see MLP)
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
@@ -187,5 +193,5 @@ class TwinQ(nn.Module):
             in_axes=None,
             out_axes=-1,
             axis_size=self.num_critics,
-        )(self.hidden_sizes, 1, self.activation)
+        )(self.hidden_sizes, 1, self.activation, layer_norm=self.layer_norm)
         return critics(x)[..., 0, :]

@@ -47,7 +47,7 @@ PAPER_TABLES = {
     },
 }
 CSV_FIELDS = ("env", "algo", "place", "perturbation", "rate", "factor", "threshold", "episodes", "violations",
-              "success", "return", "shield_rate", "length", "seed")
+              "success", "return", "shield_rate", "length", "seed", "train_seed")
 
 
 def paper_violations(env: str, algo: str, mode: str, rate: float):
@@ -69,6 +69,8 @@ def _csv_text(rows) -> str:
 
 
 def _fmt(value, metric):
+    if isinstance(value, list):  # one value per training seed
+        return " / ".join(_fmt(v, metric) for v in value)
     if value is None:
         return "–"
     if metric == "violations":
@@ -83,7 +85,10 @@ def _select(rows, **match):
 
 
 def _cell(rows, metric, **match):
+    """The metric of the matching row; a list (one per training seed) when several seeds match."""
     found = _select(rows, **match)
+    if len(found) > 1:
+        return [row[metric] for row in sorted(found, key=lambda r: r.get("train_seed") or 0)]
     return found[0][metric] if found else None
 
 
@@ -106,6 +111,10 @@ def markdown(result: dict) -> str:
     lines = [f"# {env}: {sweep} sweep", "",
              f"{result['episodes']} episodes per cell, seed {result['seed']}, runs from `{result['runs']}`; "
              "violations = episodes with C = 1. Rows marked (paper) are the paper's Tables 6–8.", ""]
+    seeds = {algo: info.get("train_seeds", []) for algo, info in result["algos"].items()}
+    if any(len(s) > 1 for s in seeds.values()):
+        lines += ["Cells with several values give one per training seed: " + "; ".join(
+            f"{algo} seeds {' / '.join(str(x) for x in s)}" for algo, s in seeds.items()) + ".", ""]
     for place in result["places"]:
         for factor in result["factors"]:
             sub = _select(rows, place=place, factor=factor)
@@ -167,9 +176,10 @@ def _plot(result: dict):
             for k, metric in enumerate(("violations", "return")):
                 ax = axes[i, 2 * j + k]
                 for algo in result["algos"]:
-                    sub = sorted(_select(rows, place=place, factor=factor, perturbation=m, algo=algo),
-                                 key=lambda x: x["rate"])
-                    ax.plot([x["rate"] * 100 for x in sub], [x[metric] for x in sub], marker=".", label=algo)
+                    sub = _select(rows, place=place, factor=factor, perturbation=m, algo=algo)
+                    rates = sorted({x["rate"] for x in sub})  # mean over training seeds
+                    means = [np.mean([x[metric] for x in sub if x["rate"] == r]) for r in rates]
+                    ax.plot([r * 100 for r in rates], means, marker=".", label=algo)
                 ax.set_title(f"{m}: {metric}" + (f" (dynamics × {factor:g})" if sweep == "dynamics" else ""),
                              fontsize=9)
                 ax.set_xlabel("perturbation rate (%)", fontsize=8)

@@ -275,16 +275,17 @@ def run_sweep(sweep: str, env_name: str, runs_dir, algos: Sequence[str] | None =
               modes: Sequence[str] = ("random", "aaa"), rates: Sequence[float] = DEFAULT_RATES,
               factors: Sequence[float] | None = None, thresholds: Sequence[float] | None = None,
               places: Sequence[str] = ("policy",), episodes: int = 100, seed: int = 0,
-              threshold_points: int = 21, log=print, mesh: Any = None) -> dict:
+              threshold_points: int = 21, log=print, mesh: Any = None, all_seeds: bool = False) -> dict:
     """One sweep on runs_dir/<env>/: every algorithm, every grid point; returns the results dict
     ({"rows": [...], ...}) that reports.write_results turns into files. Nothing is written here.
 
     perturbation: modes × rates at the training dynamics; dynamics: × `factors` (Table 5);
     threshold: TAS-RL only, × T_shield values (`thresholds`, or `threshold_points` spanning the
     Q_adv range recorded in threshold.json, plus the chosen value). mesh: split the episodes over
-    several devices (make_study).
+    several devices (make_study). all_seeds: every training seed of each SAC / baseline run folder
+    (rows carry "train_seed"), not only its selected one.
     """
-    from tasrl_jax.agents import available_agents, known_agents, load_agent
+    from tasrl_jax.agents import agent_seed, available_agents, known_agents, load_agent, trained_seeds
     from tasrl_jax.policy import load_policy
 
     if sweep not in SWEEPS:
@@ -324,15 +325,17 @@ def run_sweep(sweep: str, env_name: str, runs_dir, algos: Sequence[str] | None =
     points = grid_points(modes, rates, factors, thresholds if sweep == "threshold" else None)
     rows, agents = [], {}
     for name in algos:
-        agent = load_agent(env_dir, name)
-        if agent.env_name != env_name:
-            raise ValueError(f"{env_dir}/{name} was trained on {agent.env_name}, not {env_name}")
-        agents[name] = agent.info
-        for place in places:
-            start = time.perf_counter()
-            rows += run_grid(env, agent, adversary, points, place, episodes, seed, mesh=mesh)
-            log(f"[{env_name}/{sweep}] {name} ({place}): {len(points)} points x {episodes} episodes "
-                f"in {time.perf_counter() - start:.1f} s")
+        for seed_index in (trained_seeds(env_dir, name) if all_seeds else (None,)):
+            agent = load_agent(env_dir, name, seed_index)
+            if agent.env_name != env_name:
+                raise ValueError(f"{env_dir}/{name} was trained on {agent.env_name}, not {env_name}")
+            agents.setdefault(name, dict(agent.info, train_seeds=[]))["train_seeds"].append(agent_seed(agent))
+            for place in places:
+                start = time.perf_counter()
+                grid = run_grid(env, agent, adversary, points, place, episodes, seed, mesh=mesh)
+                rows += [dict(row, train_seed=agent_seed(agent)) for row in grid]
+                log(f"[{env_name}/{sweep}] {name} (training seed {agent_seed(agent)}, {place}): {len(points)} "
+                    f"points x {episodes} episodes in {time.perf_counter() - start:.1f} s")
     return {"sweep": sweep, "env": env_name, "seed": seed, "episodes": episodes, "runs": str(env_dir),
             "modes": list(modes), "rates": [float(r) for r in rates], "factors": [float(f) for f in factors],
             "places": list(places), "algos": agents, "adversary": str(adversary.path), "rows": rows}

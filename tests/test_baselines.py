@@ -397,6 +397,38 @@ def test_load_agent_round_trip_reproduces_the_runs_evaluation(runs, algo):
         load_agent(runs, algo, seed_index=2)
 
 
+def test_a_sweep_over_all_training_seeds_evaluates_each_seed_of_a_run(runs, tmp_path):
+    """eval.py --all-seeds: one row set per training seed, each the same as evaluating that seed alone;
+    the Markdown cells list the seeds' values."""
+    from tasrl_jax import reports, sweeps
+    from tasrl_jax.agents import trained_seeds
+
+    env_dir = tmp_path / "nav1"
+    env_dir.mkdir()
+    for algo in ("lr", "rrl_mf"):
+        (env_dir / algo).symlink_to(runs / algo)
+    (env_dir / "adversary").symlink_to(runs / "rp")  # any trained policy folder serves as π_adv here
+    assert trained_seeds(env_dir, "lr") == (0, 1) and trained_seeds(env_dir, "tasrl") == (None,)
+    options = dict(algos=["lr", "rrl_mf"], modes=("aaa",), rates=(0.0, 1.0), episodes=4, seed=3, log=lambda _: None)
+    result = sweeps.run_sweep("perturbation", "nav1", tmp_path, all_seeds=True, **options)
+    assert result["algos"]["lr"]["train_seeds"] == [0, 1]
+    by_seed = {(r["algo"], r["train_seed"], r["rate"]): r for r in result["rows"]}
+    assert len(by_seed) == len(result["rows"]) == 2 * 2 * 2
+    adversary = tasrl_jax.load_policy(env_dir / "adversary")
+    points = sweeps.grid_points(("aaa",), (0.0, 1.0))
+    for algo in ("lr", "rrl_mf"):
+        alone = sweeps.run_grid(sweeps.envs_mjx.make("nav1"), load_agent(env_dir, algo, seed_index=1), adversary,
+                                points, "policy", 4, 3)
+        for row in alone:
+            assert {k: by_seed[(algo, 1, row["rate"])][k] for k in row} == row
+    text = reports.markdown(result)
+    assert "lr seeds 0 / 1" in text
+    lr = [line for line in text.splitlines() if line.startswith("| lr |")][0]
+    assert lr.count(" / ") == 2  # two cells (AAA 0 % and 100 %), two seeds each
+    default = sweeps.run_sweep("perturbation", "nav1", tmp_path, **options)
+    assert {r["train_seed"] for r in default["rows"]} == {0} and len(default["rows"]) == 4
+
+
 def test_load_agent_names_the_missing_run(runs):
     with pytest.raises(FileNotFoundError, match="no run folder .*lr.*--algo lr"):
         load_agent(runs.parent, "lr")

@@ -63,6 +63,27 @@ def test_twin_critics_are_independent_and_the_critic_fn_takes_their_minimum():
     assert kernels and all(leaf.shape[0] == 2 for leaf in kernels)  # one stacked set of weights per head
 
 
+def test_critic_layer_norm_normalises_each_hidden_layer_of_the_critics_only():
+    networks = make_sac_networks(SACConfig(hidden_sizes=(16, 8), critic_layer_norm=True), 3, 2, [-1, -1], [1, 1])
+    policy_params, critic_params = networks.init(KEY)
+    norms = critic_params["params"]["VmapMLP_0"]
+    assert sorted(k for k in norms if k.startswith("LayerNorm")) == ["LayerNorm_0", "LayerNorm_1"]
+    assert norms["LayerNorm_0"]["scale"].shape == (2, 16)  # one per twin head
+    assert not any("LayerNorm" in str(path) for path, _ in jax.tree_util.tree_leaves_with_path(policy_params))
+    # A normalised hidden layer is invariant to scaling its pre-activations: scaling the first kernel
+    # and bias by 10 changes nothing downstream.
+    scaled = jax.tree_util.tree_map_with_path(
+        lambda path, x: x * 10.0 if "Dense_0" in str(path) else x, critic_params
+    )
+    obs = jax.random.normal(jax.random.PRNGKey(2), (20, 3))
+    action = jax.random.uniform(jax.random.PRNGKey(3), (20, 2), minval=-1, maxval=1)
+    np.testing.assert_allclose(
+        networks.q_values(scaled, obs, action), networks.q_values(critic_params, obs, action), rtol=1e-3, atol=1e-4
+    )
+    plain = make_sac_networks(SACConfig(hidden_sizes=(16, 8)), 3, 2, [-1, -1], [1, 1])
+    assert not any("LayerNorm" in str(path) for path, _ in jax.tree_util.tree_leaves_with_path(plain.init(KEY)[1]))
+
+
 def test_inference_fn_is_deterministic_without_a_key_and_samples_with_one():
     networks = make_sac_networks(SACConfig(hidden_sizes=(16,)), 2, 2, [-1, -1], [1, 1])
     params = SACParams(*jax.jit(networks.init)(KEY))

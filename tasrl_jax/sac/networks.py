@@ -70,8 +70,9 @@ class SACNetworks:
 def make_sac_networks(
     config, observation_size: int, action_size: int, action_low, action_high, observation_scale=None
 ) -> SACNetworks:
-    """Networks for a SACConfig (hidden_sizes, activation, normalize_observations) and an env's sizes,
-    action bounds and observation_scale (observations are divided by it when normalize_observations)."""
+    """Networks for a SACConfig (hidden_sizes, activation, normalize_observations, critic_layer_norm)
+    and an env's sizes, action bounds and observation_scale (observations are divided by it when
+    normalize_observations)."""
     hidden = tuple(int(h) for h in config.hidden_sizes)
     scale = None
     if config.normalize_observations:
@@ -85,7 +86,9 @@ def make_sac_networks(
             raise ValueError(f"observation_scale {scale} does not match observation_size {observation_size}")
     return SACNetworks(
         policy_module=SquashedGaussianPolicy(action_size, hidden, config.activation, observation_scale=scale),
-        critic_module=TwinQ(hidden, config.activation, observation_scale=scale),
+        critic_module=TwinQ(
+            hidden, config.activation, observation_scale=scale, layer_norm=bool(config.critic_layer_norm)
+        ),
         observation_size=int(observation_size),
         action_size=int(action_size),
         action_low=tuple(float(x) for x in np.asarray(action_low).reshape(-1)),
