@@ -93,6 +93,9 @@ class SACConfig:
         to [−1, 1]^A (−|A| + Σ log((high − low)/2) for the env's own bounds; see sac.train).
     batch_size, discount (γ), tau (τ, Polyak rate of the target critics).
     buffer_capacity: transitions kept per seed (a ring buffer on the device).
+    terminal_fraction: share of each batch drawn from a second ring buffer (terminal_capacity slots)
+        that keeps only the transitions ending an episode by termination (violations, goal arrivals);
+        0 = plain uniform replay. See SACTrainer.sample_batch for why.
     num_iterations: training iterations; each steps every env once (num_envs env steps) and then does
         updates_per_iteration gradient steps.
     warmup_iterations: iterations of uniform random actions that fill the buffer before learning
@@ -120,6 +123,8 @@ class SACConfig:
     reward_scale: float = 1.0
     cost_penalty: float = 0.0
     buffer_capacity: int = 1_000_000
+    terminal_fraction: float = 0.0
+    terminal_capacity: int = 10_000
     num_iterations: int = 1000
     updates_per_iteration: int = 1
     warmup_iterations: int = 10
@@ -157,6 +162,8 @@ class SACConfig:
                 "buffer_capacity",
                 f"must be >= batch_size ({self.batch_size}), got {self.buffer_capacity}",
             )
+        _check_range("terminal_fraction", self.terminal_fraction, 0.0, 1.0, high_open=True)
+        _check_positive("terminal_capacity", self.terminal_capacity)
         _check_positive("num_iterations", self.num_iterations)
         _check_positive("updates_per_iteration", self.updates_per_iteration, allow_zero=True)
         _check_positive("warmup_iterations", self.warmup_iterations, allow_zero=True)

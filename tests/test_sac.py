@@ -267,6 +267,36 @@ def test_time_limit_truncation_bootstraps():
     assert not bool(jnp.any(data.terminated[: int(runner.buffer.size)]))
 
 
+def test_terminal_replay_keeps_the_terminated_transitions_and_mixes_them_into_each_batch():
+    import envs_mjx
+    from tasrl_jax.replay import replay_init, replay_sample
+
+    nav1 = envs_mjx.make("nav1")  # a near-uniform policy hits a wall in a few % of its steps
+    trainer = _trainer(nav1, terminal_fraction=0.25, terminal_capacity=64, buffer_capacity=4096)
+    runner = jax.jit(lambda key: trainer.run(trainer.init(key), 40)[0])(KEY)
+    main, terminal = runner.buffer, runner.terminal_buffer
+    size, count = int(main.size), int(terminal.size)
+    assert size == 44 * 8  # 4 warm-up + 40 iterations of 8 envs, nothing overwritten
+    # The terminal buffer holds exactly the terminated transitions of the main one, in order.
+    ended = np.asarray(main.data.terminated[:size])
+    assert 0 < count == ended.sum() and bool(jnp.all(terminal.data.terminated[:count]))
+    np.testing.assert_array_equal(terminal.data.obs[:count], main.data.obs[:size][ended])
+    key = jax.random.PRNGKey(5)
+    batch = trainer.sample_batch(main, terminal, key)
+    assert batch.obs.shape == (32, 2)
+    assert bool(jnp.all(batch.terminated[-8:])) and float(jnp.mean(main.data.terminated[:size])) < 0.25
+    np.testing.assert_array_equal(batch.obs[:24], replay_sample(main, jax.random.split(key)[0], 32).obs[:24])
+    # Before the first termination the whole batch is uniform over the main buffer.
+    empty = replay_init(trainer.dummy_transition(), 64)
+    np.testing.assert_array_equal(trainer.sample_batch(main, empty, key).obs,
+                                  replay_sample(main, jax.random.split(key)[0], 32).obs)
+    # terminal_fraction 0 (the default): no second buffer, and sampling is plain replay_sample.
+    plain = _trainer(nav1, buffer_capacity=4096)
+    plain_runner = jax.jit(plain.init)(KEY)
+    assert type(plain_runner).__name__ == "Runner"  # the layout older checkpoints were written with
+    np.testing.assert_array_equal(plain.sample_batch(main, None, key).obs, replay_sample(main, key, 32).obs)
+
+
 def test_seeds_are_different_runs():
     from tasrl_jax.sac.train import seed_keys
 

@@ -44,7 +44,7 @@ from tasrl_jax import distributed
 from tasrl_jax.config import Config, SACConfig, config_from_json_dict, config_to_dict
 from tasrl_jax.evaluate import run_episodes
 from tasrl_jax.progress import MetricsWriter, progress_line
-from tasrl_jax.replay import ReplayBuffer, replay_add, replay_init, replay_sample
+from tasrl_jax.replay import ReplayBuffer, replay_add, replay_add_masked, replay_init, replay_sample
 from tasrl_jax.sac.losses import SACBatch, actor_loss, alpha_loss, critic_loss, polyak_update
 from tasrl_jax.sac.networks import SACNetworks, SACParams, make_inference_fn, make_sac_networks
 
@@ -88,6 +88,15 @@ class Runner:
     episode_cost: jax.Array
     iteration: jax.Array
     env_steps: jax.Array
+
+
+@struct.dataclass
+class TerminalReplayRunner(Runner):
+    """A Runner that also keeps the transitions ending an episode by termination (violations, goal
+    arrivals) in a buffer of their own (config.terminal_fraction > 0, see SACTrainer.sample_batch).
+    A subclass, so runs without it keep the Runner layout their checkpoints were written with."""
+
+    terminal_buffer: ReplayBuffer
 
 
 class ResumeError(ValueError):
@@ -182,7 +191,11 @@ class SACTrainer:
             jax.random.split(reset_key, self.num_envs), self.env_params
         )
         obs, env_state = distributed.constrain((obs, env_state), self.mesh)  # the env batch, split
-        runner = Runner(
+        fields = {}
+        if self.config.terminal_fraction > 0:
+            fields["terminal_buffer"] = replay_init(self.dummy_transition(), self.config.terminal_capacity)
+        runner = (TerminalReplayRunner if fields else Runner)(
+            **fields,
             training_state=self.init_training_state(network_key),
             env_state=env_state,
             obs=obs,
@@ -240,6 +253,10 @@ class SACTrainer:
             "violations": jnp.sum(finished * (episode_cost > 0)),
         }
         next_obs, env_state = distributed.constrain((next_obs, env_state), self.mesh)
+        if isinstance(runner, TerminalReplayRunner):
+            runner = runner.replace(terminal_buffer=replay_add_masked(
+                runner.terminal_buffer, transition, terminated & info["valid"]
+            ))
         runner = runner.replace(
             env_state=env_state,
             obs=next_obs,
@@ -272,10 +289,39 @@ class SACTrainer:
         part's random numbers stay those of plain SAC."""
         return state, {}
 
-    def update(self, state: TrainingState, buffer: ReplayBuffer, key: jax.Array) -> tuple[TrainingState, dict]:
-        """One gradient step on a batch of batch_size transitions sampled from `buffer`."""
+    def update(
+        self, state: TrainingState, buffer: ReplayBuffer, key: jax.Array, terminal_buffer: ReplayBuffer | None = None
+    ) -> tuple[TrainingState, dict]:
+        """One gradient step on a batch of batch_size transitions sampled from `buffer` (and from
+        `terminal_buffer`, see sample_batch)."""
         sample_key, update_key = jax.random.split(key)
-        return self.update_from_batch(state, replay_sample(buffer, sample_key, self.config.batch_size), update_key)
+        return self.update_from_batch(state, self.sample_batch(buffer, terminal_buffer, sample_key), update_key)
+
+    def sample_batch(self, buffer: ReplayBuffer, terminal_buffer: ReplayBuffer | None, key: jax.Array):
+        """batch_size transitions, uniform over `buffer`; with a terminal buffer, the last
+        round(terminal_fraction · batch_size) of them come from it instead (once it holds any).
+
+        Why: a violation or goal arrival happens at most once per episode, so a uniform batch rarely
+        holds one, and the critic barely fits those targets, the only ones that carry the episode's
+        outcome. (Maze π_task, 193k env steps: 77 goal arrivals and 17 crashes among the 100 000
+        transitions in its buffer; the critic read −2.9 on the goal arrivals, whose target is −0.15.) Off-policy TD learning has
+        the same fixed point under any sampling distribution that covers the data (tabular case), so
+        over-sampling these transitions changes how fast they are fitted, not what is learned.
+        """
+        batch_size = self.config.batch_size
+        if terminal_buffer is None:
+            return replay_sample(buffer, key, batch_size)
+        main_key, terminal_key = jax.random.split(key)
+        count = int(round(self.config.terminal_fraction * batch_size))
+        main = replay_sample(buffer, main_key, batch_size)
+        terminal = replay_sample(terminal_buffer, terminal_key, count)
+        use = terminal_buffer.size > 0
+
+        def mix(main_leaf, terminal_leaf):
+            mixed = jnp.concatenate([main_leaf[: batch_size - count], terminal_leaf], axis=0)
+            return jnp.where(use, mixed, main_leaf)
+
+        return jax.tree.map(mix, main, terminal)
 
     def update_from_batch(
         self, state: TrainingState, data: envs_mjx.Transition, key: jax.Array
@@ -348,7 +394,7 @@ class SACTrainer:
         runner, episode_metrics = self._env_step(runner.replace(key=key), step_key, self.behaviour_action)
 
         def update_step(state: TrainingState, key):
-            return self.update(state, runner.buffer, key)
+            return self.update(state, runner.buffer, key, getattr(runner, "terminal_buffer", None))
 
         training_state, update_metrics = jax.lax.scan(
             update_step, runner.training_state, jax.random.split(update_key, self.config.updates_per_iteration)
