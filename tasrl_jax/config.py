@@ -89,6 +89,10 @@ class SACConfig:
         expected discounted reward alone (the policy still maximises Q + α·entropy): the adversary's
         Q_adv is then the discounted violation probability, and the bonus no longer makes ending an
         episode (by a violation or by leaving the arena) worth more or less than it is.
+    q_target_bounds: None, or (low, high): the critic's TD targets are clipped into this range. For
+        the adversary without entropy backup Q_adv is a discounted probability, so [0, 1]: over-
+        estimates above 1 fed back through the bootstrap otherwise (nav2: Q_adv 1.15-1.26 at the start,
+        above its own pre-violation values 0.9-1.0; docs/results.md).
     initial_alpha: starting temperature α; target_entropy: None means −|A| for the action normalised
         to [−1, 1]^A (−|A| + Σ log((high − low)/2) for the env's own bounds; see sac.train).
     batch_size, discount (γ), tau (τ, Polyak rate of the target critics).
@@ -123,6 +127,7 @@ class SACConfig:
     reward_scale: float = 1.0
     cost_penalty: float = 0.0
     buffer_capacity: int = 1_000_000
+    q_target_bounds: Optional[tuple[float, float]] = None
     terminal_fraction: float = 0.0
     terminal_capacity: int = 10_000
     num_iterations: int = 1000
@@ -162,6 +167,10 @@ class SACConfig:
                 "buffer_capacity",
                 f"must be >= batch_size ({self.batch_size}), got {self.buffer_capacity}",
             )
+        if self.q_target_bounds is not None:
+            bounds = tuple(self.q_target_bounds)
+            if len(bounds) != 2 or not all(math.isfinite(b) for b in bounds) or not bounds[0] < bounds[1]:
+                raise ConfigError("q_target_bounds", f"must be [low, high] with low < high, got {self.q_target_bounds!r}")
         _check_range("terminal_fraction", self.terminal_fraction, 0.0, 1.0, high_open=True)
         _check_positive("terminal_capacity", self.terminal_capacity)
         _check_positive("num_iterations", self.num_iterations)

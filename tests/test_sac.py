@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from probe_envs import OneStep
-from tasrl_jax.config import Config, SACConfig
+from tasrl_jax.config import Config, ConfigError, SACConfig
 from tasrl_jax.networks import (
     squashed_gaussian_log_prob,
     squashed_gaussian_mode,
@@ -144,6 +144,18 @@ def test_critic_target_without_entropy_backup_is_the_plain_discounted_reward(sma
     assert float(loss) == pytest.approx(float(0.5 * jnp.mean(batch.reward**2)), rel=1e-5)
     with_backup = critic_loss(zero, zero, policy_params, alpha, batch, key, networks, gamma)[1]["target_mean"]
     assert float(with_backup) != pytest.approx(float(aux["target_mean"]))
+
+
+def test_critic_target_bounds_clip_the_target_into_the_value_range(small_networks):
+    networks, policy_params, critic_params = small_networks
+    batch, gamma, alpha, key = _batch(), 0.9, 0.3, jax.random.PRNGKey(6)
+    zero = _zero(critic_params)
+    # Q ≡ 0, no entropy term: y = r = (1, −2, 0.5, 3, 0, −1), clipped into [0, 1] -> (1, 0, 0.5, 1, 0, 0).
+    _, aux = critic_loss(zero, zero, policy_params, alpha, batch, key, networks, gamma, entropy_backup=False,
+                         target_bounds=(0.0, 1.0))
+    assert float(aux["target_mean"]) == pytest.approx(2.5 / 6, rel=1e-6)
+    with pytest.raises(ConfigError, match="q_target_bounds"):
+        SACConfig(q_target_bounds=(1.0, 0.0))
 
 
 def test_actor_loss_is_alpha_log_prob_minus_min_q(small_networks):

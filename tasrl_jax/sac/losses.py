@@ -6,7 +6,8 @@ no bootstrap); a time-limit truncation is not a termination and bootstraps from 
 
     critic_loss(critic_params, target_critic_params, policy_params, alpha, batch, key, networks, discount)
         0.5 · mean_i,b (Q_i(s, a) − y)²,  y = r + γ (1 − terminated) (min_i Q̄_i(s', a') − α log π(a' | s')),
-        a' ~ π(s'), no gradient through y; with entropy_backup=False the −α log π term is left out.
+        a' ~ π(s'), no gradient through y; with entropy_backup=False the −α log π term is left out;
+        with target_bounds (low, high) y is clipped into them (the range the true values lie in).
     actor_loss(policy_params, critic_params, alpha, obs, key, networks, penalty_fn=None)
         mean_b (α log π(a | s) − min_i Q_i(s, a) [+ penalty(s, a)]),  a ~ π(s) re-parameterised.
     alpha_loss(log_alpha, log_prob, target_entropy)
@@ -42,12 +43,16 @@ def critic_loss(
     networks: SACNetworks,
     discount: float,
     entropy_backup: bool = True,
+    target_bounds: tuple[float, float] | None = None,
 ) -> tuple[jax.Array, dict]:
     next_action, next_log_prob = networks.sample(policy_params, batch.next_obs, key)
     next_q = jnp.min(networks.q_values(target_critic_params, batch.next_obs, next_action), axis=-1)
     next_value = next_q - alpha * next_log_prob if entropy_backup else next_q
     continuation = 1.0 - batch.terminated.astype(jnp.float32)
-    target = jax.lax.stop_gradient(batch.reward + discount * continuation * next_value)
+    target = batch.reward + discount * continuation * next_value
+    if target_bounds is not None:
+        target = jnp.clip(target, target_bounds[0], target_bounds[1])
+    target = jax.lax.stop_gradient(target)
     q = networks.q_values(critic_params, batch.obs, batch.action)  # (B, 2)
     loss = 0.5 * jnp.mean(jnp.square(q - target[:, None]))
     return loss, {"q_mean": jnp.mean(q), "target_mean": jnp.mean(target)}

@@ -355,6 +355,7 @@ class SACTrainer:
             self.networks,
             self.config.discount,
             self.config.entropy_backup,
+            self.config.q_target_bounds,
         )
         critic_updates, critic_opt_state = self.critic_optimizer.update(critic_grad, state.critic_opt_state)
         critic_params = optax.apply_updates(state.critic_params, critic_updates)
