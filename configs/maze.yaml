@@ -10,6 +10,9 @@ num_seeds: 1
 
 task:                # π_task: SAC on the env reward
   objective: reward
+  # Added: this stage's own env count (the run's num_envs, 16, sizes the safety stage's forks).
+  # 64 envs x 6000 iterations = 385k env steps with 24k updates: the measured run below.
+  num_envs: 64
   hidden_sizes: [512, 512]   # SPEC §8 (public config)
   activation: relu
   normalize_observations: true   # obs / (0.3, 0.3), the arena's half-width
@@ -24,16 +27,26 @@ task:                # π_task: SAC on the env reward
   tau: 0.005                 # SPEC §8
   reward_scale: 1.0          # -d is already O(0.1) a step
   # Added (as nav1/nav2): a violation ends the episode and stops the -d cost stream, so a crash into
-  # the wall 0.05 away would beat the ~20-step way to the goal. Penalty = the cost of staying absorbed
-  # at the start distance (~0.3) until the horizon (100 steps).
-  cost_penalty: 30.0
+  # the wall 0.05 away would beat the ~20-step way to the goal. 10 is about 3x the return of the
+  # ~17-step path from the start (-2.7): a crash stays the worst outcome. (30, the cost of staying at
+  # the start distance until the horizon, surrounded the goal, 0.025 from the right wall, with crash
+  # targets of -30 and the policy stopped short of it; docs/results.md, "The maze".)
+  cost_penalty: 10.0
+  # Added: every training episode starts anywhere in the free space (evaluation: the start box), so
+  # the goal room and the second gap are in the data from the first iteration.
+  exploring_starts: 1.0
+  # Added: a quarter of each batch from the transitions that ended an episode (goal arrivals and
+  # crashes). Uniform replay held 77 goal arrivals in 100k transitions, and the critic read -2.9 on
+  # them where the target is -0.15; with this it fits them (docs/results.md, "The maze").
+  terminal_fraction: 0.25
+  terminal_capacity: 10000
   buffer_capacity: 100000
-  # 16k env steps, 4000 updates. NOT enough to reach the goal: 0 % success here, and also with 64 envs,
-  # up to 385k env steps and exploring starts (docs/results.md, "The maze").
-  num_iterations: 1000
-  warmup_iterations: 16      # 256 random steps: one batch
-  log_every: 50
-  checkpoint_every: 250
+  # 385k env steps, 24k updates: 91 % success, 9 % violations (seed 0, CPU, 14 min 25 s); the same
+  # run was at 21 % by iteration 4000, and with exploring starts 0.5 at 3000 iterations it had 0 %.
+  num_iterations: 6000
+  warmup_iterations: 16      # 1024 random steps
+  log_every: 100
+  checkpoint_every: 1000
   # Only the final evaluation (100 maze episodes x 100 steps x 500 substeps; a few seconds with the
   # fused solver, ~1 min with MJX).
   eval_every: 0

@@ -69,6 +69,9 @@ class SACConfig:
     objective: "reward" trains on reward_scale * (reward - cost_penalty * C); "cost" trains on C itself
         (the adversary: Q_adv then estimates the discounted probability of a violation, so neither
         scale nor penalty applies to it).
+    num_envs: parallel envs of this stage (and of the baselines, which train with the task section);
+        None = the run's num_envs (train.py --num-envs). The maze's π_task needs 64 envs of data per
+        iteration, while its safety stage keeps 16 so that its forks stay CPU-sized.
     hidden_sizes / activation: the MLP of the policy and of each of the twin critics.
     normalize_observations: divide observations by the env's `observation_scale` (its typical extent
         per dimension, e.g. maze (0.3, 0.3)) before either network, so inputs are O(1). Off by default;
@@ -110,6 +113,7 @@ class SACConfig:
     """
 
     objective: str = "reward"
+    num_envs: Optional[int] = None
     hidden_sizes: tuple[int, ...] = (256, 256)
     activation: str = "relu"
     normalize_observations: bool = False
@@ -149,6 +153,8 @@ class SACConfig:
         _check_positive("alpha_lr", self.alpha_lr)
         _check_positive("initial_alpha", self.initial_alpha)
         _check_positive("candidates", self.candidates)
+        if self.num_envs is not None:
+            _check_positive("num_envs", self.num_envs)
         _check_range("exploring_starts", self.exploring_starts, 0.0, 1.0)
         _check_positive("batch_size", self.batch_size)
         _check_range("discount", self.discount, 0.0, 1.0, high_open=True)
@@ -342,10 +348,11 @@ class Config:
         _check_positive("num_seeds", self.num_seeds)
         for name in ("task", "adversary"):
             section = getattr(self, name)
-            if section.buffer_capacity < self.num_envs:
+            envs = self.num_envs if section.num_envs is None else section.num_envs
+            if section.buffer_capacity < envs:
                 raise ConfigError(
                     f"{name}.buffer_capacity",
-                    f"must be >= num_envs ({self.num_envs}): one iteration writes num_envs transitions, "
+                    f"must be >= num_envs ({envs}): one iteration writes num_envs transitions, "
                     f"got {section.buffer_capacity}",
                 )
 

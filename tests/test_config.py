@@ -37,6 +37,17 @@ def test_every_env_config_loads_with_the_spec_defaults(env):
     assert config.adversary.entropy_backup is not calibrated
 
 
+def test_a_section_num_envs_replaces_the_runs_for_that_stage_only():
+    import train
+
+    config = load_config("maze")
+    assert config.num_envs == 16 and config.task.num_envs == 64 and config.adversary.num_envs is None
+    assert train._with_section_envs(config, "task").num_envs == 64
+    assert train._with_section_envs(config, "adversary") is config
+    with pytest.raises(ConfigError, match="must be >= num_envs \\(64\\)"):
+        load_config("maze", ["task.buffer_capacity=32", "task.batch_size=16"])
+
+
 def test_dotted_overrides_parse_yaml_values_including_bare_exponents():
     config = load_config("nav1", ["task.lr=1e-4", "adversary.hidden_sizes=[64, 32]", "num_envs=64", "seed=7"])
     assert config.task.lr == 1e-4 and isinstance(config.task.lr, float)
@@ -64,7 +75,10 @@ def test_round_trip_through_plain_data():
 @pytest.mark.parametrize(
     "override, key, message",
     [
-        ("task.lrr=1e-3", "task.lrr", "unknown key; allowed keys of task: objective, hidden_sizes"),
+        ("task.lrr=1e-3", "task.lrr", "unknown key; allowed keys of task: objective, num_envs, hidden_sizes"),
+        ("task.num_envs=0", "task.num_envs", "must be > 0, got 0"),
+        ("task.terminal_fraction=1.0", "task.terminal_fraction", "must lie in [0.0, 1.0)"),
+        ("adversary.q_target_bounds=[1.0, 0.0]", "adversary.q_target_bounds", "low < high"),
         ("bogus=1", "bogus", "unknown key; allowed keys: env, num_envs"),
         ("task.lr=fast", "task.lr", "must be a number, got 'fast'"),
         ("task.lr=.nan", "task.lr", "must be a finite number, got nan"),
