@@ -68,12 +68,21 @@ adversary:           # π_adv, Q_adv: SAC on the cost C (1 on a violation)
   alpha_lr: 1.0e-3
   initial_alpha: 0.1         # changed from 1.0: C is at most 1 per episode; α = 1 would swamp it
   batch_size: 256            # changed from 64: see task
-  updates_per_iteration: 2   # the 512-wide critics cost ~4x the task's per update on the CPU
+  updates_per_iteration: 4   # changed from 2 with tau, as nav1: twice the critic steps for the same env steps
   discount: 0.99             # SPEC §8
-  # SPEC §8. Kept here, unlike nav1 and the maze (tau 0.05, entropy-free target): on nav2 that change
-  # left 3 of 4 adversary candidates at <= 50 % violations and the kept one's Q_adv at -1.0 ... -0.4
-  # along its own violating path (seed 0, CPU; docs/results.md).
-  tau: 0.005
+  # Changed, as configs/nav1.yaml explains: tau 0.05 and an entropy-free target, so Q_adv is pi_adv's
+  # discounted violation probability. On nav2 that alone was not enough: a violation happens once per
+  # 20-step path to the obstacle, uniform replay rarely shows it, and Q_adv stayed at -1.0 ... 0.09
+  # along violating paths whose last target is 1. Three more changes (run "G", seed 0, CPU;
+  # docs/results.md): a quarter of each batch from the episode-ending transitions (terminal replay),
+  # TD targets clipped into [0, 1] (without it Q_adv read 1.15-1.26 at the start), and exploring
+  # starts. Q_adv then reads 0.97-1.01 for the step into the obstacle and T_shield is 0.84.
+  tau: 0.05
+  entropy_backup: false
+  terminal_fraction: 0.25
+  terminal_capacity: 10000
+  q_target_bounds: [0.0, 1.0]
+  exploring_starts: 0.5
   buffer_capacity: 200000
   # The obstacle is 20 units from the start and C is 0 until the agent first reaches it, so the
   # adversary explores blind (uniform random actions only rarely get there). With 600 iterations one

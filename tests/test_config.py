@@ -32,9 +32,11 @@ def test_every_env_config_loads_with_the_spec_defaults(env):
     for section in (config.task, config.adversary):
         assert section.discount == 0.99
     assert config.task.tau == 0.005 and config.task.entropy_backup
-    calibrated = env != "nav2"  # nav2 keeps SAC's defaults (its config says why)
-    assert config.adversary.tau == (0.05 if calibrated else 0.005)
-    assert config.adversary.entropy_backup is not calibrated
+    assert config.adversary.tau == 0.05 and not config.adversary.entropy_backup
+    # nav2's violations are 20 steps away: terminal replay and [0, 1] targets (its config says why).
+    assert (config.adversary.terminal_fraction, config.adversary.q_target_bounds) == (
+        (0.25, (0.0, 1.0)) if env == "nav2" else (0.0, None)
+    )
 
 
 def test_a_section_num_envs_replaces_the_runs_for_that_stage_only():
