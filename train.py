@@ -25,21 +25,12 @@ import sys
 from pathlib import Path
 
 
-def _with_section_envs(config, section: str):
-    """The run config with num_envs = the section's own num_envs where it sets one (SACConfig)."""
-    import dataclasses
-
-    num_envs = getattr(config, section).num_envs
-    return config if num_envs is None else dataclasses.replace(config, num_envs=num_envs)
-
-
 def _sac_stage(stage: str):
     def run(config, out_dir: Path, resume: bool, mesh=None):
         import dataclasses
 
         from tasrl_jax.sac import run_sac
 
-        config = _with_section_envs(config, stage)
         candidates = getattr(config, stage).candidates
         if candidates > config.num_seeds:  # train several, keep the best (config.py: candidates)
             config = dataclasses.replace(config, num_seeds=candidates)
@@ -108,7 +99,7 @@ def _baseline(algo: str):
     def run(config, out_dir: Path, resume: bool, mesh=None):
         from tasrl_jax.baselines import run_baseline
 
-        return run_baseline(_with_section_envs(config, "task"), algo, out_dir / algo, resume=resume, mesh=mesh)
+        return run_baseline(config, algo, out_dir / algo, resume=resume, mesh=mesh)
 
     return run
 

@@ -348,13 +348,19 @@ class Config:
         _check_positive("num_seeds", self.num_seeds)
         for name in ("task", "adversary"):
             section = getattr(self, name)
-            envs = self.num_envs if section.num_envs is None else section.num_envs
+            envs = self.envs_of(name)
             if section.buffer_capacity < envs:
                 raise ConfigError(
                     f"{name}.buffer_capacity",
                     f"must be >= num_envs ({envs}): one iteration writes num_envs transitions, "
                     f"got {section.buffer_capacity}",
                 )
+
+
+    def envs_of(self, section: str) -> int:
+        """Parallel envs of SAC section `section` ("task", "adversary"): its own num_envs, else the run's."""
+        own = getattr(self, section).num_envs
+        return self.num_envs if own is None else own
 
 
 # --- building from plain data ---------------------------------------------------------------------

@@ -40,12 +40,12 @@ def test_every_env_config_loads_with_the_spec_defaults(env):
 
 
 def test_a_section_num_envs_replaces_the_runs_for_that_stage_only():
-    import train
+    from tasrl_jax.sac.train import make_trainer
 
     config = load_config("maze")
     assert config.num_envs == 16 and config.task.num_envs == 64 and config.adversary.num_envs is None
-    assert train._with_section_envs(config, "task").num_envs == 64
-    assert train._with_section_envs(config, "adversary") is config
+    assert (config.envs_of("task"), config.envs_of("adversary")) == (64, 16)
+    assert make_trainer(config, "task").num_envs == 64 and make_trainer(config, "adversary").num_envs == 16
     with pytest.raises(ConfigError, match="must be >= num_envs \\(64\\)"):
         load_config("maze", ["task.buffer_capacity=32", "task.batch_size=16"])
 

@@ -485,14 +485,15 @@ def make_trainer(config: Config, section: str, env: envs_mjx.Env | None = None, 
         observation_scale=getattr(env, "observation_scale", None),
     )
     target_entropy = default_target_entropy(env) if sac_config.target_entropy is None else sac_config.target_entropy
+    num_envs = config.envs_of(section)
     return SACTrainer(
         config=sac_config,
-        num_envs=config.num_envs,
+        num_envs=num_envs,
         env=env,
         env_params=env.default_params() if env_params is None else env_params,
         networks=networks,
         target_entropy=target_entropy,
-        cache_key=(sac_config, config.num_envs, env, "default" if env_params is None else id(env_params)),
+        cache_key=(sac_config, num_envs, env, "default" if env_params is None else id(env_params)),
     )
 
 
@@ -690,6 +691,9 @@ def run_sac(
         if stage not in SAC_STAGES:
             raise ValueError(f"unknown SAC stage {stage!r}; choose one of {', '.join(SAC_STAGES)}")
         trainer = make_trainer(config, SAC_STAGES[stage], env=env)
+    # The stage's own env count (SACConfig.num_envs) is the run's from here on: progress lines, the
+    # device split and config.json all describe what the trainer steps.
+    config = dataclasses.replace(config, num_envs=trainer.num_envs)
     if not distributed.is_primary():
         log = lambda _line: None  # one progress line per run, not per process
     run_dir = Path(run_dir)
