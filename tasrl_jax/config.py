@@ -176,7 +176,9 @@ class SACConfig:
         if self.q_target_bounds is not None:
             bounds = tuple(self.q_target_bounds)
             if len(bounds) != 2 or not all(math.isfinite(b) for b in bounds) or not bounds[0] < bounds[1]:
-                raise ConfigError("q_target_bounds", f"must be [low, high] with low < high, got {self.q_target_bounds!r}")
+                raise ConfigError(
+                    "q_target_bounds", f"must be [low, high] with low < high, got {self.q_target_bounds!r}"
+                )
         _check_range("terminal_fraction", self.terminal_fraction, 0.0, 1.0, high_open=True)
         _check_positive("terminal_capacity", self.terminal_capacity)
         _check_positive("num_iterations", self.num_iterations)

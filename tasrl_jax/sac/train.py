@@ -253,10 +253,11 @@ class SACTrainer:
             "violations": jnp.sum(finished * (episode_cost > 0)),
         }
         next_obs, env_state = distributed.constrain((next_obs, env_state), self.mesh)
-        if isinstance(runner, TerminalReplayRunner):
-            runner = runner.replace(terminal_buffer=replay_add_masked(
-                runner.terminal_buffer, transition, terminated & info["valid"]
-            ))
+        terminal_buffer = getattr(runner, "terminal_buffer", None)  # a TerminalReplayRunner's
+        if terminal_buffer is not None:
+            runner = runner.replace(
+                terminal_buffer=replay_add_masked(terminal_buffer, transition, terminated & info["valid"])
+            )
         runner = runner.replace(
             env_state=env_state,
             obs=next_obs,
@@ -304,9 +305,10 @@ class SACTrainer:
         Why: a violation or goal arrival happens at most once per episode, so a uniform batch rarely
         holds one, and the critic barely fits those targets, the only ones that carry the episode's
         outcome. (Maze π_task, 193k env steps: 77 goal arrivals and 17 crashes among the 100 000
-        transitions in its buffer; the critic read −2.9 on the goal arrivals, whose target is −0.15.) Off-policy TD learning has
-        the same fixed point under any sampling distribution that covers the data (tabular case), so
-        over-sampling these transitions changes how fast they are fitted, not what is learned.
+        transitions in its buffer; the critic read −2.9 on the goal arrivals, whose target is −0.15.)
+        Off-policy TD learning has the same fixed point under any sampling distribution that covers
+        the data (tabular case), so over-sampling these transitions changes how fast they are fitted,
+        not what is learned.
         """
         batch_size = self.config.batch_size
         if terminal_buffer is None:
