@@ -188,3 +188,28 @@ def test_forks_fill_exactly_the_transitions_of_the_rest_of_each_episode():
                             trainer.networks, task_net, task_net)
     _, mask10 = jax.jit(every10.safety_rollouts)(zero_policy, states, KEY)
     assert int(mask10.sum()) == int((remaining * valid)[::10].sum())
+
+
+def test_update_fits_q_est_where_the_policy_and_the_shield_read_it():
+    """Q_est is trained and read through the same (normalising) function: after training on a fixed
+    batch, networks.q_values at (s, π_safe(s)) equals the target C + Q_adv(s, a) (look-ahead 0, Q_adv
+    ≡ 0). A critic fitted on raw nav coordinates but read on normalised ones fails this."""
+    env = envs_mjx.make("nav1")
+    cfg = SafetyConfig(hidden_sizes=(64, 64), vae_hidden_sizes=(8,), initial_log_std=-30.0, lookahead=0,
+                       critic_lr=1e-3)
+    sizes = (2, 2, env.action_low, env.action_high)
+    safety_net = make_safety_networks(cfg, *sizes, observation_scale=env.observation_scale)
+    sac_net = make_sac_networks(SACConfig(hidden_sizes=(8,)), *sizes, observation_scale=env.observation_scale)
+    trainer = SafetyTrainer(cfg, 2, env, env.default_params(), safety_net, sac_net, sac_net)
+    adversary = SACParams(*jax.tree.map(jnp.zeros_like, sac_net.init(KEY)))  # Q_adv ≡ 0
+    frozen = FrozenAgents(adversary, adversary)
+    obs = jnp.array([[5.0, -2.0], [15.0, 2.0], [25.0, -1.0], [35.0, 3.0], [45.0, 0.0], [30.0, -3.0]])
+    cost = jnp.array([0.0, 1.0, 0.0, 1.0, 0.0, 1.0])
+    batch = SafetyTransition(obs=obs, action=jnp.zeros((6, 2)), next_obs=obs, cost=cost, done=cost > 0)
+    state = trainer.init(KEY).state
+    step = jax.jit(lambda s, k: trainer.update(s, frozen, batch, k)[0])
+    for k in jax.random.split(KEY, 400):
+        state = step(state, k)
+    action = safety_net.mode(state.params.policy, obs)
+    q = safety_net.q_values(state.params.critic, obs, action)
+    np.testing.assert_allclose(np.asarray(q), np.repeat(np.asarray(cost)[:, None], 2, axis=1), atol=0.1)

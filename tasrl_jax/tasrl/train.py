@@ -193,8 +193,10 @@ class SafetyTrainer:
             lookahead=cfg.lookahead,
         )
         action = jax.lax.stop_gradient(action)
+        # nets.q_values, as π_safe's loss and every reader of Q_est: it normalises the observations
+        # (critic_module.apply alone would fit Q_est on raw ones that nothing else feeds it).
         grads, critic_metrics = jax.grad(critic_loss, argnums=1, has_aux=True)(
-            nets.critic_module.apply, params.critic, batch.obs, action, target
+            nets.q_values, params.critic, batch.obs, action, target
         )
         updates, critic_opt_state = self._optimizer(cfg.critic_lr).update(
             grads, state.critic_opt_state, params.critic
