@@ -62,12 +62,22 @@ adversary:           # π_adv, Q_adv: SAC on the cost C (1 on a violation)
   initial_alpha: 0.01        # changed from 1.0: C is at most 1 per episode (see task)
   batch_size: 256
   updates_per_iteration: 4   # changed from 2 with tau: twice the critic steps for the same env steps
-  discount: 0.99
-  # Changed, as configs/nav1.yaml explains: tau 0.05 and an entropy-free target, so Q_adv is pi_adv's
-  # discounted violation probability within the stage's budget (checked here: Q_adv along pi_adv's
-  # 6-step path into a wall 0.96 -> 1.00; docs/results.md).
+  # Changed from 0.99: the walls are never more than a few steps away, so with 0.99 every Q_adv is
+  # gamma^k for k <= ~6, and the measured critic read 0.87-1.02 over the whole maze, with every
+  # action at a start state within 0.873-0.912. 0.5 is Table 4's gamma_risk for the maze (the
+  # baselines' risk critics): 0.65-0.77 for the step towards a wall 0.025 away, 0.23-0.25 for the
+  # step away (seed 0, CPU; docs/results.md).
+  discount: 0.5
+  # As configs/nav1.yaml explains: tau 0.05 and an entropy-free target, so Q_adv is pi_adv's
+  # discounted violation probability; as configs/nav2.yaml: a quarter of each batch from the
+  # episode-ending transitions and TD targets clipped into [0, 1]; and, as the task, exploring starts
+  # over the whole free space, so the goal room is in the data (without it Q_adv read 1.25-1.77 there).
   tau: 0.05
   entropy_backup: false
+  terminal_fraction: 0.25
+  terminal_capacity: 10000
+  q_target_bounds: [0.0, 1.0]
+  exploring_starts: 1.0
   buffer_capacity: 100000
   num_iterations: 300        # 5k env steps, 1200 updates: the walls are at most ~0.1 away, violations come fast
   warmup_iterations: 16
@@ -79,7 +89,13 @@ adversary:           # π_adv, Q_adv: SAC on the cost C (1 on a violation)
 safety:              # π_safe, Q_est, VAE: TAS-RL's Algorithm 1 (Table 3)
   hidden_sizes: [256, 256]   # Table 3
   activation: relu
-  lr: 3.0e-4                 # Table 3
+  # Changed from Table 3's 3e-4 (Table 3 has 3e-6 for nav1): at 3e-4 pi_safe's tanh mean ran into
+  # one corner of the action box at every state within 1-3 iterations, before Q_est had learned
+  # Q_adv's action dependence, and stayed there (tanh saturated, no gradient): safety ratio 0.00,
+  # shielded violations at AAA 100 % 100 of 100. At 3e-5: 0.95 and 0/0 by iteration 8 (seed 0, CPU,
+  # --fork-every 5; docs/results.md). The initial std stays SPEC's 0.1, the whole action box: a
+  # narrower one (0.01, 0.03) saturated the same way at 3e-5, as Q_est then sees too few actions.
+  lr: 3.0e-5
   beta: 0.7                  # Table 3
   eta: 0.5                   # Table 3
   vae_hidden_sizes: [256, 256]  # not in Table 3; the public code's VAE is small
