@@ -25,19 +25,20 @@ def test_every_env_config_loads_with_the_spec_defaults(env):
     assert config.env == env
     assert config.task.objective == "reward" and config.adversary.objective == "cost"
     # SPEC §8: task hidden maze 512, nav1 128, nav2 512 (changed to 128 in configs/nav2.yaml, a measured
-    # choice explained there); adversary 512; γ 0.99; τ 0.005 (the adversary's 0.05 with a plain,
+    # choice explained there); adversary 512; γ 0.99 (the maze adversary's 0.5, Table 4's γ_risk, is a
+    # measured choice explained in configs/maze.yaml); τ 0.005 (the adversary's 0.05 with a plain,
     # entropy-free target is a measured choice explained in the configs: Q_adv is the shield's critic).
     assert config.task.hidden_sizes[0] == {"maze": 512, "nav1": 128, "nav2": 128}[env]
     assert config.adversary.hidden_sizes[0] == 512
-    for section in (config.task, config.adversary):
-        assert section.discount == 0.99
+    assert config.task.discount == 0.99
+    assert config.adversary.discount == (0.5 if env == "maze" else 0.99)
     assert config.task.tau == 0.005 and config.task.entropy_backup
     assert config.adversary.tau == 0.05 and not config.adversary.entropy_backup
-    # nav2's violations are 20 steps away: terminal replay and [0, 1] targets (its config says why).
+    # nav2's violations are 20 steps away, the maze's Q_adv must tell actions apart a step from a wall:
+    # terminal replay and [0, 1] targets (their configs say why).
     assert (config.adversary.terminal_fraction, config.adversary.q_target_bounds) == (
-        (0.25, (0.0, 1.0)) if env == "nav2" else (0.0, None)
+        (0.25, (0.0, 1.0)) if env in ("nav2", "maze") else (0.0, None)
     )
-
 
 def test_a_section_num_envs_replaces_the_runs_for_that_stage_only():
     from tasrl_jax.sac.train import make_trainer
