@@ -138,17 +138,26 @@ def _short_number(value, _position=None) -> str:
     return f"{value:g}"
 
 
+# The default panels: a SAC run (task, adversary, baselines) against env steps, a TAS-RL safety run
+# (Fig. 4 of the paper: π_safe's safety and the shielded violations) against iterations.
+SAC_COLUMNS = ("return", "success_rate", "violation_rate", "eval_success_rate", "eval_violation_rate")
+SAFETY_COLUMNS = ("safety_cost_rate", "critic_loss", "eval_safety_ratio", "eval_shielded_violations_aaa0",
+                  "eval_shielded_violations_aaa100")
+
+
 def plot_metrics(
     run_dirs: Iterable[str | Path],
     out_png: str | Path,
-    columns: Iterable[str] = ("return", "success_rate", "violation_rate", "eval_success_rate", "eval_violation_rate"),
-    x: str = "env_steps",
+    columns: Iterable[str] | None = None,
+    x: str | None = None,
     title: str | None = None,
 ) -> Path:
     """Training curves of one or more runs (one line per run and seed, one panel per column) as a PNG.
 
-    Columns missing from a run or never measured (all NaN) are left out; NaN points are skipped, so
-    evaluation columns show as markers at the evaluated iterations.
+    columns / x default to SAC_COLUMNS against env_steps, or SAFETY_COLUMNS against iteration for
+    runs without env steps (TAS-RL safety stages). Columns missing from a run or never measured (all
+    NaN) are left out; NaN points are skipped, so evaluation columns show as markers at the evaluated
+    iterations.
     """
     import matplotlib
 
@@ -157,6 +166,9 @@ def plot_metrics(
     from matplotlib.ticker import FuncFormatter, MaxNLocator
 
     runs = [(Path(d), read_metrics(d)) for d in run_dirs]
+    sac = any(rows and "env_steps" in rows[0] for _, rows in runs)
+    columns = (SAC_COLUMNS if sac else SAFETY_COLUMNS) if columns is None else columns
+    x = ("env_steps" if sac else "iteration") if x is None else x
     columns = [c for c in columns if any(rows and c in rows[0] and any(math.isfinite(r[c]) for r in rows) for _, rows in runs)]
     if not columns:
         raise ValueError(f"nothing to plot in {', '.join(str(d) for d, _ in runs)}")

@@ -240,3 +240,21 @@ def test_a_stage_with_candidates_trains_that_many_seeds_and_loads_the_selected_o
     (out / "adversary" / "eval.json").write_text(json.dumps(dict(evaluation, selected_seed=1)))
     assert load_policy(out / "adversary").seed_index == 1
     assert load_policy(out / "adversary", seed_index=0).seed_index == 0
+
+
+def test_plot_metrics_draws_sac_runs_against_env_steps_and_safety_runs_against_iterations(nav1_run, tmp_path):
+    """A TAS-RL safety folder has no env_steps; its default panels are π_safe's safety and the shielded
+    violations per iteration (Fig. 4), not the SAC columns it lacks."""
+    from tasrl_jax.progress import MetricsWriter, plot_metrics
+
+    safety = tmp_path / "safety"
+    MetricsWriter(safety).write([
+        {"iteration": i, "safety_cost_rate": 0.1 / i, "critic_loss": 1.0 / i, "eval_safety_ratio": 0.5,
+         "eval_shielded_violations_aaa0": 3.0, "eval_shielded_violations_aaa100": float("nan")}
+        for i in (1, 2, 3)
+    ])
+    for run in (nav1_run[1], safety):
+        png = plot_metrics([run], tmp_path / f"{run.name}.png")
+        assert png.stat().st_size > 1000
+    with pytest.raises(ValueError, match="nothing to plot"):
+        plot_metrics([safety], tmp_path / "x.png", columns=("return",))
