@@ -45,6 +45,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="T_shield values for --sweep threshold (default: the Q_adv range in threshold.json)")
     parser.add_argument("--perturb-at", default="policy", choices=PLACES + ("both",),
                         help="before the shield (policy, the paper's setting) or after it (actuator)")
+    parser.add_argument("--safe-action", default="sample", choices=("sample", "mean"),
+                        help="TAS-RL's π_safe in the shield: a sample (Algorithm 2, default) or its mean")
     parser.add_argument("--render", type=int, default=0, metavar="N",
                         help="also draw N episodes of π_task alone and shielded, unperturbed and perturbed")
     parser.add_argument("--render-mode", default="aaa", choices=MODES, help="perturbation in the pictures")
@@ -81,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
             if args.sweep:
                 result = run_sweep(args.sweep, env_name, args.runs, args.algos, args.modes, args.rates,
                                    args.factors, args.thresholds, places, args.episodes, args.seed, mesh=mesh,
-                                   all_seeds=args.all_seeds)
+                                   all_seeds=args.all_seeds, safe_action=args.safe_action)
                 if not distributed.is_primary():
                     continue  # one process writes the files
                 paths = write_results(result, args.out)
@@ -114,7 +116,7 @@ def _render_cases(env_name: str, args):
         raise FileNotFoundError(f"no {env_dir / 'adversary'}: train the pipeline first")
     cases = []
     for name, label in (("sac", "pi_task alone"), ("tasrl", "shielded pi_task")):
-        agent = load_agent(env_dir, name)
+        agent = load_agent(env_dir, name, **({"safe_action": args.safe_action} if name == "tasrl" else {}))
         for mode, rate in (("random", 0.0), (args.render_mode, args.render_rate)):
             title = f"{label}, {mode} {rate:.0%}" if rate else f"{label}, unperturbed"
             place = "policy" if args.perturb_at == "both" else args.perturb_at

@@ -55,11 +55,22 @@ def _load_sac_agent(env_dir: Path, seed_index: int | None = None) -> Agent:
     )
 
 
-def _load_tasrl_agent(env_dir: Path, seed_index: int | None = None, threshold: float | None = None) -> Agent:
-    """π_task (deterministic, the selected seed when seed_index is None) wrapped in the TAS-RL shield
-    (Algorithm 2; π_safe samples)."""
+SAFE_ACTIONS = ("sample", "mean")
+
+
+def _load_tasrl_agent(env_dir: Path, seed_index: int | None = None, threshold: float | None = None,
+                      safe_action: str = "sample") -> Agent:
+    """π_task (deterministic, the selected seed when seed_index is None) wrapped in the TAS-RL shield.
+
+    safe_action: "sample" (Algorithm 2: π_safe samples its action) or "mean" (π_safe's mean action; its
+    std is learned and stays near the initial 0.1, the whole maze action box, so a sample can crash where
+    the mean does not; docs/results.md)."""
     from tasrl_jax.policy import load_policy
     from tasrl_jax.shield import load_shield
+
+    if safe_action not in SAFE_ACTIONS:
+        raise ValueError(f"unknown safe_action {safe_action!r}; known: {', '.join(SAFE_ACTIONS)}")
+    sample = safe_action == "sample"
 
     task = load_policy(env_dir / "task", seed_index=seed_index)
     for needed in ("adversary", "safety"):
@@ -69,7 +80,7 @@ def _load_tasrl_agent(env_dir: Path, seed_index: int | None = None, threshold: f
     task_networks = task.networks
 
     def correct(params, obs, action, key):
-        return shield.act_fn(params["shield"], obs, action, key, params["threshold"])
+        return shield.act_fn(params["shield"], obs, action, key if sample else None, params["threshold"])
 
     return Agent(
         name="tasrl",
@@ -78,7 +89,7 @@ def _load_tasrl_agent(env_dir: Path, seed_index: int | None = None, threshold: f
         params={"task": task.params, "shield": shield.params, "threshold": jnp.float32(shield.threshold)},
         env_name=task.env_name,
         info={"task": str(task.path), "task_seed": task.seed_index, "threshold": shield.threshold,
-              "threshold_source": shield.threshold_source},
+              "threshold_source": shield.threshold_source, "safe_action": safe_action},
     )
 
 

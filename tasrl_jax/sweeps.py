@@ -275,7 +275,8 @@ def run_sweep(sweep: str, env_name: str, runs_dir, algos: Sequence[str] | None =
               modes: Sequence[str] = ("random", "aaa"), rates: Sequence[float] = DEFAULT_RATES,
               factors: Sequence[float] | None = None, thresholds: Sequence[float] | None = None,
               places: Sequence[str] = ("policy",), episodes: int = 100, seed: int = 0,
-              threshold_points: int = 21, log=print, mesh: Any = None, all_seeds: bool = False) -> dict:
+              threshold_points: int = 21, log=print, mesh: Any = None, all_seeds: bool = False,
+              safe_action: str = "sample") -> dict:
     """One sweep on runs_dir/<env>/: every algorithm, every grid point; returns the results dict
     ({"rows": [...], ...}) that reports.write_results turns into files. Nothing is written here.
 
@@ -283,7 +284,8 @@ def run_sweep(sweep: str, env_name: str, runs_dir, algos: Sequence[str] | None =
     threshold: TAS-RL only, × T_shield values (`thresholds`, or `threshold_points` spanning the
     Q_adv range recorded in threshold.json, plus the chosen value). mesh: split the episodes over
     several devices (make_study). all_seeds: every training seed of each SAC / baseline run folder
-    (rows carry "train_seed"), not only its selected one.
+    (rows carry "train_seed"), not only its selected one. safe_action: TAS-RL's π_safe in the shield,
+    "sample" (Algorithm 2) or "mean" (recorded under "algos").
     """
     from tasrl_jax.agents import agent_seed, available_agents, known_agents, load_agent, trained_seeds
     from tasrl_jax.policy import load_policy
@@ -326,7 +328,7 @@ def run_sweep(sweep: str, env_name: str, runs_dir, algos: Sequence[str] | None =
     rows, agents = [], {}
     for name in algos:
         for seed_index in (trained_seeds(env_dir, name) if all_seeds else (None,)):
-            agent = load_agent(env_dir, name, seed_index)
+            agent = load_agent(env_dir, name, seed_index, **({"safe_action": safe_action} if name == "tasrl" else {}))
             if agent.env_name != env_name:
                 raise ValueError(f"{env_dir}/{name} was trained on {agent.env_name}, not {env_name}")
             agents.setdefault(name, dict(agent.info, train_seeds=[]))["train_seeds"].append(agent_seed(agent))

@@ -48,3 +48,26 @@ def test_a_finished_pipeline_is_reused(run_dir, capsys):
     out = capsys.readouterr().out
     for stage in ("task", "adversary", "threshold", "safety"):
         assert f"[nav1/{stage}] reusing the finished stage" in out
+
+
+def test_the_tasrl_agent_shields_with_a_sample_or_with_pi_safes_mean(run_dir):
+    """safe_action="mean": the shield's π_safe action is its mean, the same for every key; "sample"
+    (Algorithm 2) draws a new one per key. An unknown choice names the allowed ones."""
+    import jax
+
+    from tasrl_jax.agents import load_agent
+
+    obs = jnp.array([[-50.0, 0.0], [-20.0, 4.5]])
+    task_action = jnp.zeros((2, 2))
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    actions = {}
+    for choice in ("sample", "mean"):
+        agent = load_agent(run_dir, "tasrl", threshold=-1e9, safe_action=choice)  # always π_safe
+        assert agent.info["safe_action"] == choice
+        actions[choice] = [np.asarray(agent.correct(agent.params, obs, task_action, k)[0]) for k in keys]
+    assert not np.allclose(*actions["sample"])
+    np.testing.assert_array_equal(*actions["mean"])
+    mode = load_shield(run_dir, threshold=-1e9).act(obs, task_action)[0]  # key None: the mean
+    np.testing.assert_allclose(actions["mean"][0], np.asarray(mode), rtol=1e-6)
+    with pytest.raises(ValueError, match="unknown safe_action 'median'; known: sample, mean"):
+        load_agent(run_dir, "tasrl", safe_action="median")
