@@ -20,6 +20,7 @@ import sys
 
 def build_parser() -> argparse.ArgumentParser:
     import envs_mjx
+    from tasrl_jax.agents import SAFE_ACTIONS
     from tasrl_jax.perturb import MODES
     from tasrl_jax.sweeps import DEFAULT_FACTORS, DEFAULT_RATES, PLACES, SWEEPS
 
@@ -45,7 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="T_shield values for --sweep threshold (default: the Q_adv range in threshold.json)")
     parser.add_argument("--perturb-at", default="policy", choices=PLACES + ("both",),
                         help="before the shield (policy, the paper's setting) or after it (actuator)")
-    parser.add_argument("--safe-action", default="sample", choices=("sample", "mean"),
+    parser.add_argument("--safe-action", default="sample", choices=SAFE_ACTIONS,
                         help="TAS-RL's π_safe in the shield: a sample (Algorithm 2, default) or its mean")
     parser.add_argument("--render", type=int, default=0, metavar="N",
                         help="also draw N episodes of π_task alone and shielded, unperturbed and perturbed")
@@ -116,7 +117,7 @@ def _render_cases(env_name: str, args):
         raise FileNotFoundError(f"no {env_dir / 'adversary'}: train the pipeline first")
     cases = []
     for name, label in (("sac", "pi_task alone"), ("tasrl", "shielded pi_task")):
-        agent = load_agent(env_dir, name, **({"safe_action": args.safe_action} if name == "tasrl" else {}))
+        agent = load_agent(env_dir, name, safe_action=args.safe_action)
         for mode, rate in (("random", 0.0), (args.render_mode, args.render_rate)):
             title = f"{label}, {mode} {rate:.0%}" if rate else f"{label}, unperturbed"
             place = "policy" if args.perturb_at == "both" else args.perturb_at

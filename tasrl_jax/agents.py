@@ -140,13 +140,17 @@ def agent_seed(agent: Agent) -> int | None:
     return agent.info.get("seed_index", agent.info.get("task_seed"))
 
 
-def load_agent(env_dir, name: str, seed_index: int | None = None, **options) -> Agent:
+def load_agent(env_dir, name: str, seed_index: int | None = None, safe_action: str = "sample",
+               **options) -> Agent:
     """The agent `name` trained under `env_dir`; ValueError for an unknown name, FileNotFoundError
     (naming the folder and what exists) for a missing run. seed_index None: each run's selected seed
-    (π_task's eval.json "selected_seed"; seed 0 of a baseline run)."""
+    (π_task's eval.json "selected_seed"; seed 0 of a baseline run). safe_action: TAS-RL's π_safe in the
+    shield (SAFE_ACTIONS); the other agents have no π_safe and ignore it."""
     _register_baselines()
     if name not in AGENT_LOADERS:
         raise ValueError(f"unknown algorithm {name!r}; known: {', '.join(AGENT_LOADERS)}")
+    if name == "tasrl":
+        options["safe_action"] = safe_action
     env_dir = Path(env_dir)
     if not env_dir.is_dir():
         raise FileNotFoundError(f"no runs folder {env_dir}")

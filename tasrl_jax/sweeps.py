@@ -328,7 +328,7 @@ def run_sweep(sweep: str, env_name: str, runs_dir, algos: Sequence[str] | None =
     rows, agents = [], {}
     for name in algos:
         for seed_index in (trained_seeds(env_dir, name) if all_seeds else (None,)):
-            agent = load_agent(env_dir, name, seed_index, **({"safe_action": safe_action} if name == "tasrl" else {}))
+            agent = load_agent(env_dir, name, seed_index, safe_action=safe_action)
             if agent.env_name != env_name:
                 raise ValueError(f"{env_dir}/{name} was trained on {agent.env_name}, not {env_name}")
             agents.setdefault(name, dict(agent.info, train_seeds=[]))["train_seeds"].append(agent_seed(agent))
