@@ -87,6 +87,12 @@ class Env:
         """reward, cost (0/1 float), goal, out_of_range for the transition qpos -> next_qpos."""
         raise NotImplementedError
 
+    def prepare(self, params: Any) -> Any:
+        """params with what depends on them alone computed (nav: the MJX gain), for a loop that steps
+        many times under the same params: call it outside the loop, since XLA does not hoist that
+        work out of a scan. Pure and idempotent; stepping unprepared params gives the same result."""
+        return params
+
     # --- shared -----------------------------------------------------------------------------------
     def observation(self, state: EnvState) -> jax.Array:
         return state.qpos.astype(jnp.float32)
@@ -195,6 +201,8 @@ def rollout(
     """
     batch = jax.tree.leaves(state)[0].shape[0]
     params_axis = _batch_axes(params, batch)
+    if not jax.tree.leaves(params_axis):  # params shared by the batch: prepare them once, not per step
+        params = env.prepare(params)
     batched_step = jax.vmap(env.step, in_axes=(0, 0, 0, params_axis))
 
     def one_step(carry, step_key):

@@ -11,7 +11,8 @@ h times the new velocity. With m = 1 the displacement is linear in the action:
 g(0) = 1, g(0.02) = 0.98909, g(0.2) = 0.89826 and g falls strictly as c grows. `displacement_gain`
 is this closed form; tests check the MJX physics against it (and it against CPU MuJoCo). The Gaussian
 noise σ ε is added to the position after the physics. Because the system is linear, the env step asks
-MJX for the gain of a unit velocity (once per params, see `_physics`) and applies it to the action.
+MJX for the gain of a unit velocity and applies it to the action; `prepare` runs that simulation once
+for loops that step many times under the same params (it is ~all of a step's latency on a GPU).
 """
 
 from __future__ import annotations
@@ -58,10 +59,15 @@ NAV2_EXPLORE = (-60.0, 10.0, -20.0, 20.0)
 
 @struct.dataclass
 class NavParams:
-    """Dynamics parameters (SPEC §2, Table 5): σ = noise_scale, c = air_resistance (joint damping)."""
+    """Dynamics parameters (SPEC §2, Table 5): σ = noise_scale, c = air_resistance (joint damping).
+
+    gain is derived, never set by hand: `Navigation.prepare` fills it with the MJX gain of
+    air_resistance (a scalar; both joints have the same damping); None = each step simulates it.
+    """
 
     noise_scale: jax.Array = 0.05
     air_resistance: jax.Array = 0.02
+    gain: jax.Array | None = None
 
 
 def displacement_gain(air_resistance, substeps: int = SUBSTEPS):
@@ -125,12 +131,19 @@ class Navigation(Env):
         data = jax.lax.fori_loop(0, SUBSTEPS, lambda _, d: mjx.step(model, d), data)
         return data.qpos
 
+    def mjx_gain(self, air_resistance) -> jax.Array:
+        """The point mass without contacts is linear in its start velocity and translation invariant,
+        so one MJX simulation of a unit velocity gives the displacement gain for every state and action
+        (tests check it against stepping MJX with each action)."""
+        return self.mjx_displacement(jnp.ones((2,), jnp.float32), air_resistance)[0]
+
+    def prepare(self, params: NavParams) -> NavParams:
+        return params.replace(gain=self.mjx_gain(params.air_resistance))
+
     def _physics(self, key, qpos, action, params):
-        # The point mass without contacts is linear in its start velocity and translation invariant,
-        # so one MJX simulation of a unit velocity gives the displacement gain for every state and
-        # action. It depends on params alone: under vmap over envs with shared params it runs once per
-        # batch, not once per env (tests check it against stepping MJX with each action).
-        gain = self.mjx_displacement(jnp.ones((2,), jnp.float32), params.air_resistance)
+        # Depends on params alone: under vmap over envs with shared params it runs once per step for
+        # the batch, and once per loop when the loop prepared the params.
+        gain = self.mjx_gain(params.air_resistance) if params.gain is None else params.gain
         moved = qpos + gain * action + params.noise_scale * jax.random.normal(key, (2,), jnp.float32)
         # Obstacles are absorbing: a state inside one never leaves it.
         return jnp.where(in_boxes(qpos, self.obstacles), qpos, moved)

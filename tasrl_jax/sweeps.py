@@ -107,6 +107,7 @@ def make_study(env: envs_mjx.Env, agent: Agent, adversary, place: str = "policy"
         trace_count["study"] += 1
         reset_key, run_key = jax.random.split(key)
         step = jax.vmap(env.step, in_axes=(0, 0, 0, None))
+        env_params = env.prepare(env_params)  # once per study, not at every step
 
         def one_step(carry, step_key):
             state, totals = carry
@@ -149,7 +150,7 @@ def record_episodes(env, agent: Agent, adversary, mode: str, rate: float, place:
     """Trajectories for pictures: positions (N, T+1, 2), valid (N, T+1), used (N, T+1) (the step
     leaving that position was the correction's), violation (N,). Same key scheme as the study."""
     act = make_actor(env, agent, adversary, place)
-    env_params = env.default_params()
+    env_params = env.prepare(env.default_params())
     steps = env.horizon
 
     @jax.jit

@@ -91,6 +91,36 @@ def test_step_matches_closed_form_under_the_same_noise(name, factor):
     np.testing.assert_array_equal(obs, nxt.qpos)
 
 
+def test_prepared_params_step_exactly_like_unprepared_ones():
+    """prepare (the MJX gain simulated once per params) changes no number: per step, in a rollout, and
+    under vmap over a batch of drags; it recomputes the gain, so a stale one cannot survive."""
+    env = envs_mjx.make("nav1")
+    keys = jax.random.split(KEY, 32)
+    states = jax.vmap(env.reset, in_axes=(0, None))(keys, env.default_params())[1]
+    actions = jax.random.uniform(jax.random.PRNGKey(3), (32, 2), minval=-1, maxval=1)
+    drags = jnp.linspace(0.0, 0.4, 32)
+    raw = NavParams(noise_scale=jnp.full((32,), 0.05), air_resistance=drags)
+    prepared = jax.vmap(env.prepare)(raw)
+    np.testing.assert_allclose(prepared.gain, displacement_gain(drags), rtol=1e-5)
+    step = jax.vmap(env.step)
+    np.testing.assert_array_equal(step(keys, states, actions, raw)[1].qpos, step(keys, states, actions, prepared)[1].qpos)
+    stale = env.prepare(env.prepare(env.default_params()).replace(air_resistance=jnp.float32(0.3)))
+    np.testing.assert_allclose(stale.gain, displacement_gain(0.3), rtol=1e-5)
+
+    policy = lambda obs, k: jax.random.uniform(k, obs.shape, minval=-1, maxval=1)
+    params = env.default_params()
+    _, shared = envs_mjx.rollout(env, policy, KEY, states, params, 20)  # prepares internally
+    manual_step = jax.vmap(env.step, in_axes=(0, 0, 0, None))
+
+    def one(state, k):  # the same loop by hand, stepping unprepared params
+        policy_key, env_key = jax.random.split(k)
+        action = policy(jax.vmap(env.observation)(state), policy_key)
+        return manual_step(jax.random.split(env_key, 32), state, action, params)[1], state.qpos
+
+    _, qpos = jax.lax.scan(one, states, jax.random.split(KEY, 20))
+    np.testing.assert_array_equal(shared.obs, qpos)
+
+
 @pytest.mark.parametrize("name", NAV)
 def test_start_distribution(name):
     env = envs_mjx.make(name)

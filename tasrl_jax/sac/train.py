@@ -416,7 +416,8 @@ class SACTrainer:
 
     def run(self, runner: Runner, num_iterations: int) -> tuple[Runner, dict]:
         """`num_iterations` iterations as one lax.scan; metrics stacked (num_iterations,)."""
-        return jax.lax.scan(self.iteration, runner, None, length=num_iterations)
+        prepared = dataclasses.replace(self, env_params=self.env.prepare(self.env_params))  # once per scan
+        return jax.lax.scan(prepared.iteration, runner, None, length=num_iterations)
 
     def train(self, key: jax.Array) -> tuple[Runner, dict]:
         """The whole budget (config.num_iterations) from one key: a pure, jittable function."""

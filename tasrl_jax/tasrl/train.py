@@ -121,7 +121,7 @@ class SafetyTrainer:
     # --- step 1: behaviour ----------------------------------------------------------------------
     def behaviour(self, frozen: FrozenAgents, key: jax.Array):
         """The behaviour rollout: (pre-step states (T, B), sources (T, B), transitions (T, B))."""
-        env, params = self.env, self.env_params
+        env, params = self.env, self.env.prepare(self.env_params)  # once, not at every step
         reset_key, key = jax.random.split(key)
         _, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(reset_key, self.num_envs), params)
         state = distributed.constrain(state, self.mesh)  # the behaviour envs, split over the devices
