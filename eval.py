@@ -17,6 +17,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from tasrl_jax import compilation_cache
+
 
 def build_parser() -> argparse.ArgumentParser:
     import envs_mjx
@@ -32,6 +34,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--out", default="results", help="results folder (default results/)")
     parser.add_argument("--episodes", type=int, default=100, help="episodes per grid point (default 100)")
     parser.add_argument("--seed", type=int, default=0, help="evaluation seed (recorded in the results)")
+    compilation_cache.add_argument(parser)
     parser.add_argument("--algos", nargs="+", default=None, help="algorithms (default: every trained one)")
     parser.add_argument("--all-seeds", action="store_true",
                         help="every training seed of each SAC / baseline run (train.py --seeds N), "
@@ -76,7 +79,8 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         mesh = distributed.setup_devices(args)
-    except distributed.DeviceError as error:
+        compilation_cache.enable_compilation_cache(args.compilation_cache)
+    except (distributed.DeviceError, ValueError) as error:
         parser.error(str(error))
     places = ("policy", "actuator") if args.perturb_at == "both" else (args.perturb_at,)
     try:

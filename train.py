@@ -24,6 +24,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from tasrl_jax import compilation_cache
+
 
 def _sac_stage(stage: str):
     def run(config, out_dir: Path, resume: bool, mesh=None):
@@ -144,6 +146,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--num-envs", type=int, default=None, help="parallel envs per seed (config num_envs)")
     parser.add_argument("--seeds", type=int, default=None, help="seeds trained at once as a vmap (config num_seeds)")
     parser.add_argument("--seed", type=int, default=None, help="root RNG seed (config seed)")
+    compilation_cache.add_argument(parser)
     parser.add_argument("--resume", action="store_true", help="continue from the stage folder's last checkpoint")
     parser.add_argument(
         "--set", action="append", default=[], metavar="KEY=VALUE",
@@ -167,7 +170,8 @@ def main(argv: list[str] | None = None) -> int:
 
     try:  # before any computation: jax.distributed.initialize must come first
         mesh = setup_devices(args)
-    except DeviceError as error:
+        compilation_cache.enable_compilation_cache(args.compilation_cache)
+    except (DeviceError, ValueError) as error:
         parser.error(str(error))
 
     overrides = list(args.set)

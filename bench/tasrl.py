@@ -2,10 +2,12 @@
 beside the sequential way of the public code (one env, a Python loop, a copy of the env per behaviour
 step and one safety episode per copy), measured in the same run.
 
-    python bench/tasrl.py --env nav1 --num-envs 256 [--out results.json]
+    python bench/tasrl.py --env nav1 --num-envs 256 [--run runs/nav1] [--out results.json]
 
-Networks are freshly initialised (Table 3 sizes): speed does not depend on what they learned, except
-through episode lengths, which are reported (safety steps = valid transitions written).
+Networks are freshly initialised (Table 3 sizes), or with --run the trained π_task, π_adv and π_safe
+(best) of a pipeline folder. Speed depends on what they learned only through episode lengths: an
+untrained π_safe ends most forks early, a trained one plays them to the horizon. Both counts are
+reported: "scanned" = every fork x horizon step computed, "valid" = transitions written to D_safe.
 """
 
 from __future__ import annotations
@@ -95,15 +97,28 @@ def main() -> None:
     parser.add_argument("--env", default="nav1", choices=["nav1", "nav2"])
     parser.add_argument("--num-envs", type=int, default=256)
     parser.add_argument("--updates", type=int, default=256)
+    parser.add_argument("--run", default=None, help="a pipeline folder (task/, adversary/, safety/) whose "
+                        "trained networks to use instead of fresh ones")
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
     config = load_config(args.env, [f"num_envs={args.num_envs}"])
     trainer = make_safety_trainer(config)
     key = jax.random.PRNGKey(0)
     runner = jax.jit(trainer.init)(key)
-    task_p = trainer.task_networks.init(jax.random.PRNGKey(1))
-    adv_p = trainer.adversary_networks.init(jax.random.PRNGKey(2))
-    frozen = FrozenAgents(SACParams(*task_p), SACParams(*adv_p))
+    if args.run:
+        from pathlib import Path
+
+        from tasrl_jax.policy import load_policy
+        from tasrl_jax.tasrl.train import load_safety
+
+        run = Path(args.run)
+        frozen = FrozenAgents(load_policy(run / "task").params, load_policy(run / "adversary").params)
+        runner = runner.replace(state=runner.state.replace(
+            params=runner.state.params.replace(policy=load_safety(run / "safety").params.policy)))
+    else:
+        task_p = trainer.task_networks.init(jax.random.PRNGKey(1))
+        adv_p = trainer.adversary_networks.init(jax.random.PRNGKey(2))
+        frozen = FrozenAgents(SACParams(*task_p), SACParams(*adv_p))
     device = jax.devices()[0]
 
     states, *_ = jax.jit(trainer.behaviour)(frozen, key)
@@ -133,7 +148,7 @@ def main() -> None:
     seq_rate, seq_steps = sequential(trainer.env, jax.device_get(runner.state.params.policy))
     result = {
         "device": f"{device.platform}:{device.device_kind}",
-        "env": args.env, "num_envs": args.num_envs, "forks": forks,
+        "env": args.env, "num_envs": args.num_envs, "forks": forks, "networks": args.run or "fresh",
         "safety_steps_valid_per_s": float(steps) / seconds,
         "safety_steps_scanned_per_s": env_steps_scanned / seconds,
         "rollout_seconds": seconds, "valid_steps": int(steps),

@@ -71,3 +71,30 @@ def test_the_tasrl_agent_shields_with_a_sample_or_with_pi_safes_mean(run_dir):
     np.testing.assert_allclose(actions["mean"][0], np.asarray(mode), rtol=1e-6)
     with pytest.raises(ValueError, match="unknown safe_action 'median'; known: sample, mean"):
         load_agent(run_dir, "tasrl", safe_action="median")
+
+
+def test_the_compilation_cache_option_writes_compiled_programs_and_rejects_a_bad_folder(tmp_path):
+    """--compilation-cache DIR makes JAX write each compiled program there (checked in a fresh process,
+    since JAX reads the setting at its first compilation); 'off' turns it off; a folder that cannot be
+    created is an error naming it."""
+    import subprocess
+    import sys
+
+    from tasrl_jax.compilation_cache import enable_compilation_cache
+
+    assert enable_compilation_cache("off") is None
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    with pytest.raises(ValueError, match="a_file/cache"):
+        enable_compilation_cache(blocker / "cache")
+
+    cache = tmp_path / "xla"
+    script = (
+        "import jax, jax.numpy as jnp\n"
+        "from tasrl_jax.compilation_cache import enable_compilation_cache\n"
+        f"enable_compilation_cache({str(cache)!r})\n"
+        "jax.config.update('jax_persistent_cache_min_compile_time_secs', 0.0)\n"
+        "print(jax.jit(lambda x: jnp.sin(x) * 3.0)(jnp.arange(4.0)).sum())\n"
+    )
+    subprocess.run([sys.executable, "-c", script], check=True, capture_output=True)
+    assert any(cache.iterdir())
