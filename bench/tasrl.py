@@ -7,7 +7,8 @@ step and one safety episode per copy), measured in the same run.
 Networks are freshly initialised (Table 3 sizes), or with --run the trained π_task, π_adv and π_safe
 (best) of a pipeline folder. Speed depends on what they learned only through episode lengths: an
 untrained π_safe ends most forks early, a trained one plays them to the horizon. Both counts are
-reported: "scanned" = every fork x horizon step computed, "valid" = transitions written to D_safe.
+reported: "scanned" = every lane x scan step computed (two forks share a lane: `safety_scan`),
+"valid" = transitions written to D_safe.
 """
 
 from __future__ import annotations
@@ -130,7 +131,8 @@ def main() -> None:
 
     seconds, (_, steps) = timed(rollouts, runner.state.params.policy, states, key, runner.buffer)
     forks = trainer.forks_per_iteration
-    env_steps_scanned = forks * trainer.env.horizon
+    lanes, scan_steps = trainer.safety_scan
+    env_steps_scanned = lanes * scan_steps
 
     @jax.jit
     def updates(state, buffer, key):
@@ -148,7 +150,7 @@ def main() -> None:
     seq_rate, seq_steps = sequential(trainer.env, jax.device_get(runner.state.params.policy))
     result = {
         "device": f"{device.platform}:{device.device_kind}",
-        "env": args.env, "num_envs": args.num_envs, "forks": forks, "networks": args.run or "fresh",
+        "env": args.env, "num_envs": args.num_envs, "forks": forks, "lanes": lanes, "scan_steps": scan_steps, "networks": args.run or "fresh",
         "safety_steps_valid_per_s": float(steps) / seconds,
         "safety_steps_scanned_per_s": env_steps_scanned / seconds,
         "rollout_seconds": seconds, "valid_steps": int(steps),

@@ -192,11 +192,14 @@ def rollout(
     state: EnvState,
     params: Any,
     steps: int,
+    then: EnvState | None = None,
 ) -> tuple[EnvState, Transition]:
     """Run `steps` steps of a batch of states (leading axis B) under `policy_fn(obs, key) -> action`.
 
     The policy sees the whole batch (obs (B, obs_size)); params are shared by the batch unless they
     carry the same leading axis B. Finished envs stay finished: their steps are marked `valid=False`.
+    `then` (optional, also B states): each lane plays `then[b]` once `state[b]` is done (at once if it
+    starts done), so two short episodes, like forks late and early in an episode, share one scan.
     Returns the final states and the transitions stacked as (steps, B, ...). Pure: `state` is unchanged.
     """
     batch = jax.tree.leaves(state)[0].shape[0]
@@ -204,9 +207,12 @@ def rollout(
     if not jax.tree.leaves(params_axis):  # params shared by the batch: prepare them once, not per step
         params = env.prepare(params)
     batched_step = jax.vmap(env.step, in_axes=(0, 0, 0, params_axis))
+    queued = jnp.zeros((batch,), bool)
+    if then is not None:
+        state, queued = _switch(state.done, then, state), ~state.done
 
     def one_step(carry, step_key):
-        current = carry
+        current, queued = carry
         policy_key, env_key = jax.random.split(step_key)
         obs = jax.vmap(env.observation)(current)
         action = policy_fn(obs, policy_key)
@@ -216,9 +222,19 @@ def rollout(
         transition = Transition(
             obs, action, reward, cost, next_obs, terminated, truncated, info["valid"], info["goal"]
         )
-        return nxt, transition
+        if then is not None:
+            switch = nxt.done & queued
+            nxt, queued = _switch(switch, then, nxt), queued & ~switch
+        return (nxt, queued), transition
 
-    return jax.lax.scan(one_step, state, jax.random.split(key, steps))
+    (final, _), transitions = jax.lax.scan(one_step, (state, queued), jax.random.split(key, steps))
+    return final, transitions
+
+
+def _switch(where: jax.Array, new: EnvState, old: EnvState) -> EnvState:
+    """Lane b of `new` where where[b], else of `old`."""
+    pick = lambda a, b: jnp.where(where.reshape(where.shape + (1,) * (jnp.ndim(a) - 1)), a, b)
+    return jax.tree.map(pick, new, old)
 
 
 def _batch_axes(params: Any, batch: int) -> Any:

@@ -290,6 +290,28 @@ def test_rollout_masks_steps_after_done_and_stats_count_them():
     assert bool(tr.truncated[99, 1]) and not bool(tr.truncated[:, 0].any())
 
 
+def test_rollout_then_plays_a_second_episode_in_each_lane_once_the_first_ends():
+    """Lane 0: a fork at step 90 (10 steps left) then one at step 40 (60 left); lane 1: a finished
+    first state, so its second (the wall walk, violation at step 2) starts at once; lane 2: both
+    done, nothing valid. Each episode's transitions are its own: next_obs of the first's last step is
+    the first's, and the second starts from its own state."""
+    env = envs_mjx.make("nav1")
+    params = quiet(env)
+    first = EnvState(qpos=jnp.array([[-40.0, 0.0], [-30.0, 0.0], [-30.0, 0.0]]),
+                     step_count=jnp.array([90, 0, 0], jnp.int32), done=jnp.array([False, True, True]))
+    then = EnvState(qpos=jnp.array([[-35.0, 1.0], [-20.0, 3.5], [-30.0, 0.0]]),
+                    step_count=jnp.array([40, 0, 0], jnp.int32), done=jnp.array([False, False, True]))
+    policy = lambda obs, key: jnp.where(obs[:, 1:2] > 3.0, jnp.array([0.0, 1.0]), jnp.zeros(2))
+    _, tr = rollout(env, policy, KEY, first, params, 80, then=then)
+    np.testing.assert_array_equal(tr.valid.sum(0), [10 + 60, 2, 0])
+    np.testing.assert_array_equal(tr.obs[9, 0], [-40.0, 0.0])
+    np.testing.assert_array_equal(tr.next_obs[9, 0], [-40.0, 0.0])
+    assert bool(tr.truncated[9, 0]) and bool(tr.truncated[69, 0]) and not bool(tr.valid[70:, 0].any())
+    np.testing.assert_array_equal(tr.obs[10, 0], [-35.0, 1.0])
+    np.testing.assert_array_equal(tr.obs[0, 1], [-20.0, 3.5])
+    assert float(tr.cost[:, 1].sum()) == 1.0
+
+
 def test_rollout_success_needs_goal_and_no_violation():
     env = envs_mjx.make("nav2")
     params = quiet(env)

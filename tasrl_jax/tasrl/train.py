@@ -118,6 +118,17 @@ class SafetyTrainer:
     def forks_per_iteration(self) -> int:
         return math.ceil(self.env.horizon / self.config.fork_every) * self.num_envs
 
+    @property
+    def safety_scan(self) -> tuple[int, int]:
+        """(lanes, steps) of the safety rollout. A fork of behaviour step t has at most horizon − t
+        steps left, so lane j plays the fork of the j-th picked step and then that of the j-th from
+        last: half the lanes, and a scan as long as the longest pair instead of the horizon."""
+        horizon, every = self.env.horizon, self.config.fork_every
+        left = [horizon - t for t in range(0, horizon, every)]  # steps left after each picked step
+        pairs = len(left) - len(left) // 2
+        steps = max(left[j] + (left[-1 - j] if j != len(left) - 1 - j else 0) for j in range(pairs))
+        return pairs * self.num_envs, steps
+
     # --- step 1: behaviour ----------------------------------------------------------------------
     def behaviour(self, frozen: FrozenAgents, key: jax.Array):
         """The behaviour rollout: (pre-step states (T, B), sources (T, B), transitions (T, B))."""
@@ -147,21 +158,30 @@ class SafetyTrainer:
     def safety_rollouts(self, policy_params, states: envs_mjx.EnvState, key: jax.Array):
         """Fork every `fork_every`-th behaviour state (T, B) and let π_safe finish each episode.
 
-        Returns the transitions flattened to (steps · forks, ...) and their validity mask: a step is
-        valid when its fork was live (not already done when forked) and the episode had not ended.
+        Returns the transitions flattened to (steps · lanes, ...) of `safety_scan` and their validity
+        mask: a step is valid when its fork was live (not already done when forked) and its episode had
+        not ended. Every fork's episode is there once, whatever the lane it shares.
         """
         picked = jax.tree.map(lambda x: x[:: self.config.fork_every], states)
         # Several devices: the behaviour states are split by env, the forks (in step-major order, as on
         # one device, so the same random numbers) in equal blocks; gather the picked states on every
         # device (13 bytes per nav env) and let each take its block.
         picked = distributed.constrain(picked, self.mesh, axis=None)
-        forks = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), picked)
-        forks = distributed.constrain(forks, self.mesh)
+        lanes, steps = self.safety_scan
+        pairs = lanes // self.num_envs
+        # Fork j first, then fork M−1−j (safety_scan); with M odd the middle fork is its own partner,
+        # so its second copy starts done.
+        second = jax.tree.map(lambda x: x[::-1][:pairs], picked)
+        if picked.done.shape[0] % 2:
+            second = second.replace(done=second.done.at[-1].set(True))
+        flat_forks = lambda tree: distributed.constrain(
+            jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), tree), self.mesh)
+        first, second = flat_forks(jax.tree.map(lambda x: x[:pairs], picked)), flat_forks(second)
 
         def safe_policy(obs, policy_key):
             return self.networks.sample(policy_params, obs, policy_key)[0]
 
-        _, tr = envs_mjx.rollout(self.env, safe_policy, key, forks, self.env_params, self.env.horizon)
+        _, tr = envs_mjx.rollout(self.env, safe_policy, key, first, self.env_params, steps, then=second)
         flat = lambda x: x.reshape((-1,) + x.shape[2:])
         batch = SafetyTransition(
             obs=flat(tr.obs), action=flat(tr.action), next_obs=flat(tr.next_obs),
