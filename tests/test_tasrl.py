@@ -188,6 +188,13 @@ def test_forks_fill_exactly_the_transitions_of_the_rest_of_each_episode():
                             trainer.networks, task_net, task_net)
     _, mask10 = jax.jit(every10.safety_rollouts)(zero_policy, states, KEY)
     assert int(mask10.sum()) == int((remaining * valid)[::10].sum())
+    # Every 7th: 15 picked steps, an odd count, so the middle fork shares its lane with no other (its
+    # episode must be counted once, not twice or never).
+    every7 = SafetyTrainer(cfg.__class__(**{**cfg.__dict__, "fork_every": 7}), 2, env, params,
+                           trainer.networks, task_net, task_net)
+    assert every7.safety_scan == (8 * 2, 102)  # pair 0: 100 + 2 steps left
+    _, mask7 = jax.jit(every7.safety_rollouts)(zero_policy, states, KEY)
+    assert int(mask7.sum()) == int((remaining * valid)[::7].sum())
 
 
 def test_update_fits_q_est_where_the_policy_and_the_shield_read_it():
