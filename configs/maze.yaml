@@ -61,7 +61,13 @@ adversary:           # π_adv, Q_adv: SAC on the cost C (1 on a violation)
   alpha_lr: 3.0e-4
   initial_alpha: 0.01        # changed from 1.0: C is at most 1 per episode (see task)
   batch_size: 256
-  updates_per_iteration: 4   # changed from 2 with tau: twice the critic steps for the same env steps
+  # Changed from 2 (with tau and num_iterations): 8 critic steps per iteration, 12k in all. With 1200
+  # (300 x 4, the earlier setting) Q_adv did not rank actions next to the walls: at (-0.144, -0.182),
+  # 0.014 from the x = -0.1 wall, the 3 of 25 grid actions that hit it read 0.06-0.17 and the safe
+  # ones up to 0.21 (correlation with the outcome 0.06), and the shield let pi_task's crashes from the
+  # start box through (Q_adv 0.05-0.09 on their last steps). With 12k: 0.85-0.86 against at most
+  # 0.80, correlation 0.68, 0.15-0.16 in open space (seed 0, CPU; docs/results.md).
+  updates_per_iteration: 8
   # Changed from 0.99: the walls are never more than a few steps away, so with 0.99 every Q_adv is
   # gamma^k for k <= ~6, and the measured critic read 0.87-1.02 over the whole maze, with every
   # action at a start state within 0.873-0.912. 0.5 is Table 4's gamma_risk for the maze (the
@@ -79,10 +85,10 @@ adversary:           # π_adv, Q_adv: SAC on the cost C (1 on a violation)
   q_target_bounds: [0.0, 1.0]
   exploring_starts: 1.0
   buffer_capacity: 100000
-  num_iterations: 300        # 5k env steps, 1200 updates: the walls are at most ~0.1 away, violations come fast
+  num_iterations: 1500       # 24k env steps, 12k updates (see updates_per_iteration); 8.5 min on the CPU
   warmup_iterations: 16
-  log_every: 50
-  checkpoint_every: 150
+  log_every: 250
+  checkpoint_every: 500
   eval_every: 0              # see task
   eval_episodes: 100
 
