@@ -22,7 +22,7 @@ from tasrl_jax import compilation_cache
 
 def build_parser() -> argparse.ArgumentParser:
     import envs_mjx
-    from tasrl_jax.agents import SAFE_ACTIONS
+    from tasrl_jax.config import SAFE_ACTIONS
     from tasrl_jax.perturb import MODES
     from tasrl_jax.sweeps import DEFAULT_FACTORS, DEFAULT_RATES, PLACES, SWEEPS
 
@@ -49,8 +49,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="T_shield values for --sweep threshold (default: the Q_adv range in threshold.json)")
     parser.add_argument("--perturb-at", default="policy", choices=PLACES + ("both",),
                         help="before the shield (policy, the paper's setting) or after it (actuator)")
-    parser.add_argument("--safe-action", default="sample", choices=SAFE_ACTIONS,
-                        help="TAS-RL's π_safe in the shield: a sample (Algorithm 2, default) or its mean")
+    parser.add_argument("--safe-action", default=None, choices=SAFE_ACTIONS,
+                        help="TAS-RL's π_safe in the shield: a sample (Algorithm 2) or its mean "
+                             "(default: the run's safety.safe_action)")
     parser.add_argument("--render", type=int, default=0, metavar="N",
                         help="also draw N episodes of π_task alone and shielded, unperturbed and perturbed")
     parser.add_argument("--render-mode", default="aaa", choices=MODES, help="perturbation in the pictures")

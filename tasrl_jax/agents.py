@@ -21,6 +21,8 @@ from typing import Any, Callable
 
 import jax.numpy as jnp
 
+from tasrl_jax.config import SAFE_ACTIONS
+
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class Agent:
@@ -55,28 +57,26 @@ def _load_sac_agent(env_dir: Path, seed_index: int | None = None) -> Agent:
     )
 
 
-SAFE_ACTIONS = ("sample", "mean")
-
-
 def _load_tasrl_agent(env_dir: Path, seed_index: int | None = None, threshold: float | None = None,
-                      safe_action: str = "sample") -> Agent:
+                      safe_action: str | None = None) -> Agent:
     """π_task (deterministic, the selected seed when seed_index is None) wrapped in the TAS-RL shield.
 
-    safe_action: "sample" (Algorithm 2: π_safe samples its action) or "mean" (π_safe's mean action; its
-    std is learned and stays near the initial 0.1, the whole maze action box, so a sample can crash where
-    the mean does not; docs/results.md)."""
+    safe_action: "sample" (Algorithm 2: π_safe samples its action) or "mean" (π_safe's mean action; on
+    the maze its learned std stays near the initial 0.1, the whole action box, so a sample can crash
+    where the mean does not; docs/results.md); None: the run's safety.safe_action."""
     from tasrl_jax.policy import load_policy
     from tasrl_jax.shield import load_shield
 
-    if safe_action not in SAFE_ACTIONS:
+    if safe_action is not None and safe_action not in SAFE_ACTIONS:
         raise ValueError(f"unknown safe_action {safe_action!r}; known: {', '.join(SAFE_ACTIONS)}")
-    sample = safe_action == "sample"
 
     task = load_policy(env_dir / "task", seed_index=seed_index)
     for needed in ("adversary", "safety"):
         if not (env_dir / needed).is_dir():
             raise FileNotFoundError(f"tasrl needs {env_dir / needed}: run `python train.py --env {task.env_name}`")
     shield = load_shield(env_dir, threshold=threshold)
+    safe_action = shield.safe_action if safe_action is None else safe_action
+    sample = safe_action == "sample"
     task_networks = task.networks
 
     def correct(params, obs, action, key):
@@ -140,12 +140,12 @@ def agent_seed(agent: Agent) -> int | None:
     return agent.info.get("seed_index", agent.info.get("task_seed"))
 
 
-def load_agent(env_dir, name: str, seed_index: int | None = None, safe_action: str = "sample",
+def load_agent(env_dir, name: str, seed_index: int | None = None, safe_action: str | None = None,
                **options) -> Agent:
     """The agent `name` trained under `env_dir`; ValueError for an unknown name, FileNotFoundError
     (naming the folder and what exists) for a missing run. seed_index None: each run's selected seed
     (π_task's eval.json "selected_seed"; seed 0 of a baseline run). safe_action: TAS-RL's π_safe in the
-    shield (SAFE_ACTIONS); the other agents have no π_safe and ignore it."""
+    shield (SAFE_ACTIONS; None: the run's safety.safe_action); the other agents have no π_safe and ignore it."""
     _register_baselines()
     if name not in AGENT_LOADERS:
         raise ValueError(f"unknown algorithm {name!r}; known: {', '.join(AGENT_LOADERS)}")

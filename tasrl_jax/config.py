@@ -28,6 +28,8 @@ import yaml
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 ACTIVATIONS = ("relu", "tanh", "elu", "gelu", "swish")
+# π_safe's action in evaluation (SafetyConfig.safe_action): Algorithm 2's sample, or its mean.
+SAFE_ACTIONS = ("sample", "mean")
 SAC_OBJECTIVES = ("reward", "cost")
 
 
@@ -212,6 +214,9 @@ class SafetyConfig:
     checkpoint_every / eval_every: iterations, multiples of log_every (0 = only at the end).
     eval_episodes: episodes per evaluation; eval_threshold: T_shield used for the evaluation that
         keeps the best model (a run folder's threshold.json, if it exists, wins).
+    safe_action: π_safe's action wherever it is evaluated (training evaluation, threshold sweep,
+        summary, eval.py): "sample" (Algorithm 2's a ~ π_safe(s)) or "mean" (its mean action, as
+        π_task is evaluated). Training always samples.
     """
 
     hidden_sizes: tuple[int, ...] = (512, 512)
@@ -235,6 +240,7 @@ class SafetyConfig:
     eval_every: int = 1
     eval_episodes: int = 100
     eval_threshold: float = 0.8
+    safe_action: str = "sample"
 
     def __post_init__(self):
         for name in ("hidden_sizes", "vae_hidden_sizes"):
@@ -248,6 +254,7 @@ class SafetyConfig:
                      "log_every", "eval_episodes", "fork_every", "updates_per_iteration"):
             _check_positive(name, getattr(self, name))
         _check_positive("vae_beta_kl", self.vae_beta_kl, allow_zero=True)
+        _check_choice("safe_action", self.safe_action, SAFE_ACTIONS)
         _check_positive("lookahead", self.lookahead, allow_zero=True)
         _check_range("beta", self.beta, 0.0, 1.0)
         _check_range("eta", self.eta, 0.0, 1.0)

@@ -17,6 +17,8 @@ from typing import Any, Callable
 import jax
 import jax.numpy as jnp
 
+from tasrl_jax.config import SAFE_ACTIONS
+
 THRESHOLD_FILE = "threshold.json"
 
 
@@ -34,6 +36,7 @@ class Shield:
     """π_safe and Q_adv with T_shield; `act_fn(params, obs, task_action, key, threshold)` is pure.
 
     With key=None π_safe acts with its mean; with a key it samples (Algorithm 2 samples).
+    `safe_action` is the run's safety.safe_action, the choice its evaluations used.
     """
 
     act_fn: Callable
@@ -41,6 +44,7 @@ class Shield:
     threshold: float
     run_dir: Path
     threshold_source: str
+    safe_action: str = "sample"
 
     def __post_init__(self):
         object.__setattr__(self, "_act", jax.jit(self.act_fn))
@@ -101,7 +105,17 @@ def load_shield(run_dir, threshold: float | None = None, seed_index: int = 0) ->
     adversary_networks = adversary.networks
     act_fn = make_shield_fn(safety.networks, adversary_networks)
     params = {"safety": safety.params.policy, "adversary": adversary.params}
-    return Shield(act_fn=act_fn, params=params, threshold=threshold, run_dir=run_dir, threshold_source=source)
+    return Shield(act_fn=act_fn, params=params, threshold=threshold, run_dir=run_dir, threshold_source=source,
+                  safe_action=safety.config.safety.safe_action)
+
+
+def safe_act_fn(safety_networks, policy_params, safe_action: str = "sample") -> Callable:
+    """(obs, key) -> π_safe's action: a sample ("sample", Algorithm 2) or its mean ("mean", key unused)."""
+    if safe_action not in SAFE_ACTIONS:
+        raise ValueError(f"unknown safe_action {safe_action!r}; known: {', '.join(SAFE_ACTIONS)}")
+    if safe_action == "mean":
+        return lambda obs, key: safety_networks.mode(policy_params, obs)
+    return lambda obs, key: safety_networks.sample(policy_params, obs, key)[0]
 
 
 def shielded_aaa_policy(task_act, adversary_act, adversary_critic, safe_act, threshold, rate, shielded=True):
@@ -124,14 +138,16 @@ def shielded_aaa_policy(task_act, adversary_act, adversary_critic, safe_act, thr
     return policy
 
 
-def agents_shielded_policy(task, adversary, safety, safety_policy_params, threshold, rate, shielded=True):
+def agents_shielded_policy(task, adversary, safety, safety_policy_params, threshold, rate, shielded=True,
+                           safe_action: str = "sample"):
     """`shielded_aaa_policy` for trained agents: task / adversary are (SACNetworks, SACParams) pairs,
-    safety the SafetyNetworks whose π_safe has parameters `safety_policy_params`."""
+    safety the SafetyNetworks whose π_safe has parameters `safety_policy_params` (acting by
+    `safe_action`, see safe_act_fn)."""
     (task_net, task_params), (adv_net, adv_params) = task, adversary
     return shielded_aaa_policy(
         task_act=lambda obs: task_net.mode(task_params.policy, obs),
         adversary_act=lambda obs, k: adv_net.sample(adv_params.policy, obs, k)[0],
         adversary_critic=lambda obs, a: jnp.min(adv_net.q_values(adv_params.critic, obs, a), axis=-1),
-        safe_act=lambda obs, k: safety.sample(safety_policy_params, obs, k)[0],
+        safe_act=safe_act_fn(safety, safety_policy_params, safe_action),
         threshold=threshold, rate=rate, shielded=shielded,
     )

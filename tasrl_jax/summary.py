@@ -1,7 +1,7 @@
 """The closing summary of `train.py --stage all`: the shielded π_task under 0 % and 100 % AAA.
 
 Also written as <run>/summary.json. Each number is over `episodes` episodes (deterministic π_task,
-sampled π_adv and π_safe), with T_shield from the run's threshold.json.
+sampled π_adv, π_safe as the run's safety.safe_action), with T_shield from the run's threshold.json.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import numpy as np
 import envs_mjx
 from tasrl_jax.checkpoint import write_json_atomic
 from tasrl_jax.evaluate import run_episodes
-from tasrl_jax.shield import THRESHOLD_FILE, agents_shielded_policy, read_threshold
+from tasrl_jax.shield import THRESHOLD_FILE, agents_shielded_policy, read_threshold, safe_act_fn
 
 
 def shield_study(run_dir, seed: int = 0, episodes: int = 100, rates=(0.0, 1.0)) -> dict:
@@ -27,12 +27,14 @@ def shield_study(run_dir, seed: int = 0, episodes: int = 100, rates=(0.0, 1.0)) 
     threshold = float(read_threshold(run_dir)["threshold"])
     task, adversary = load_policy(run_dir / "task"), load_policy(run_dir / "adversary")
     safety = load_safety(run_dir / "safety")
+    safe_action = safety.config.safety.safe_action
     env = envs_mjx.make(task.env_name)
     params = env.default_params()
 
     def study(rate, shielded, key):
         act = agents_shielded_policy((task.networks, task.params), (adversary.networks, adversary.params),
-                                     safety.networks, safety.params.policy, threshold, rate, shielded)
+                                     safety.networks, safety.params.policy, threshold, rate, shielded,
+                                     safe_action=safe_action)
         stats = run_episodes(env, act, key, episodes, params)
         return jnp.sum(stats.violation), jnp.mean(stats.success), jnp.mean(stats.episode_return)
 
@@ -44,10 +46,10 @@ def shield_study(run_dir, seed: int = 0, episodes: int = 100, rates=(0.0, 1.0)) 
         for i, rate in enumerate(rates):
             rows.append({"shield": shielded, "aaa_rate": float(rate), "violations": int(violations[i]),
                          "success": float(success[i]), "return": float(returns[i]), "episodes": episodes})
-    alone = run_episodes(env, lambda obs, k: safety.networks.sample(safety.params.policy, obs, k)[0],
+    alone = run_episodes(env, safe_act_fn(safety.networks, safety.params.policy, safe_action),
                          jax.random.fold_in(key, 1), episodes, params)
     return {"env": env.name, "threshold": threshold, "threshold_source": str(run_dir / THRESHOLD_FILE),
-            "seed": seed, "rows": rows, "safety_ratio": float(1.0 - np.mean(jax.device_get(alone.violation)))}
+            "seed": seed, "safe_action": safe_action, "rows": rows, "safety_ratio": float(1.0 - np.mean(jax.device_get(alone.violation)))}
 
 
 def pipeline_summary(run_dir, seed: int = 0, wall_time_s: float | None = None, episodes: int = 100) -> str:
@@ -55,7 +57,7 @@ def pipeline_summary(run_dir, seed: int = 0, wall_time_s: float | None = None, e
     result["wall_time_s"] = wall_time_s
     write_json_atomic(Path(run_dir) / "summary.json", result)
     lines = [f"== {result['env']} summary: T_shield {result['threshold']:.4f}, {episodes} episodes per row, "
-             f"seed {seed}" + (f", pipeline wall time {wall_time_s:.0f} s" if wall_time_s else ""),
+             f"seed {seed}, π_safe's {result['safe_action']} action" + (f", pipeline wall time {wall_time_s:.0f} s" if wall_time_s else ""),
              "| policy | AAA rate | violations | success | mean return |", "|---|---|---|---|---|"]
     for row in result["rows"]:
         name = "shielded π_task" if row["shield"] else "π_task alone"

@@ -277,7 +277,7 @@ def run_sweep(sweep: str, env_name: str, runs_dir, algos: Sequence[str] | None =
               factors: Sequence[float] | None = None, thresholds: Sequence[float] | None = None,
               places: Sequence[str] = ("policy",), episodes: int = 100, seed: int = 0,
               threshold_points: int = 21, log=print, mesh: Any = None, all_seeds: bool = False,
-              safe_action: str = "sample") -> dict:
+              safe_action: str | None = None) -> dict:
     """One sweep on runs_dir/<env>/: every algorithm, every grid point; returns the results dict
     ({"rows": [...], ...}) that reports.write_results turns into files. Nothing is written here.
 
@@ -286,7 +286,7 @@ def run_sweep(sweep: str, env_name: str, runs_dir, algos: Sequence[str] | None =
     Q_adv range recorded in threshold.json, plus the chosen value). mesh: split the episodes over
     several devices (make_study). all_seeds: every training seed of each SAC / baseline run folder
     (rows carry "train_seed"), not only its selected one. safe_action: TAS-RL's π_safe in the shield,
-    "sample" (Algorithm 2) or "mean" (recorded under "algos").
+    "sample" (Algorithm 2) or "mean" (recorded under "algos"); None: each run's safety.safe_action.
     """
     from tasrl_jax.agents import agent_seed, available_agents, known_agents, load_agent, trained_seeds
     from tasrl_jax.policy import load_policy

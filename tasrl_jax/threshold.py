@@ -145,7 +145,8 @@ def sensitivity(env, params, task, adversary, safety, key, thresholds, episodes:
 
     def stats(threshold, rate, key):
         act = agents_shielded_policy((task.networks, task.params), (adversary.networks, adversary.params),
-                                     safety.networks, safety.params.policy, threshold, rate)
+                                     safety.networks, safety.params.policy, threshold, rate,
+                                     safe_action=safety.config.safety.safe_action)
         result = run_episodes(env, act, key, episodes, params, mesh=mesh)
         return jnp.sum(result.violation), jnp.mean(result.success), jnp.mean(result.episode_return)
 
@@ -159,6 +160,7 @@ def sensitivity(env, params, task, adversary, safety, key, thresholds, episodes:
         "success": np.asarray(success).tolist(),
         "return": np.asarray(returns).tolist(),
         "episodes": episodes,
+        "safe_action": safety.config.safety.safe_action,
     }
 
 

@@ -32,7 +32,7 @@ from tasrl_jax import checkpoint as ckpt
 from tasrl_jax import distributed
 from tasrl_jax.evaluate import run_episodes
 from tasrl_jax.replay import ReplayBuffer, replay_add_masked, replay_init, replay_sample
-from tasrl_jax.shield import agents_shielded_policy
+from tasrl_jax.shield import agents_shielded_policy, safe_act_fn
 from tasrl_jax.tasrl.losses import SafetyTransition, critic_loss, critic_target, policy_loss, vae_loss
 from tasrl_jax.tasrl.networks import SafetyNetworks, SafetyParams, make_safety_networks
 
@@ -278,18 +278,17 @@ class SafetyTrainer:
 
     # --- evaluation -----------------------------------------------------------------------------
     def evaluate(self, policy_params, frozen: FrozenAgents, key: jax.Array, threshold, episodes: int):
-        """π_safe alone (safety ratio) and the shielded deterministic π_task under 0 % / 100 % AAA."""
+        """π_safe alone (safety ratio) and the shielded deterministic π_task under 0 % / 100 % AAA, with
+        π_safe acting by config.safe_action."""
         safe_key, clean_key, aaa_key = jax.random.split(key, 3)
-        nets, adv = self.networks, self.adversary_networks
+        nets, adv, safe_action = self.networks, self.adversary_networks, self.config.safe_action
 
-        alone = run_episodes(
-            self.env, lambda obs, k: nets.sample(policy_params, obs, k)[0], safe_key, episodes, self.env_params,
-            mesh=self.mesh,
-        )
+        alone = run_episodes(self.env, safe_act_fn(nets, policy_params, safe_action), safe_key, episodes,
+                             self.env_params, mesh=self.mesh)
 
         def shielded(rate):
             return agents_shielded_policy((self.task_networks, frozen.task), (adv, frozen.adversary),
-                                          nets, policy_params, threshold, rate)
+                                          nets, policy_params, threshold, rate, safe_action=safe_action)
 
         clean = run_episodes(self.env, shielded(0.0), clean_key, episodes, self.env_params, mesh=self.mesh)
         attacked = run_episodes(self.env, shielded(1.0), aaa_key, episodes, self.env_params, mesh=self.mesh)
