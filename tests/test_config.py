@@ -101,6 +101,7 @@ def test_round_trip_through_plain_data():
         ("task.eval_every=150", "task.eval_every", "must be a multiple of log_every (100)"),
         ("adversary.reward_scale=2.0", "adversary.objective", "'cost' trains on C alone"),
         ("task=3", "task", "must be a mapping of SACConfig fields"),
+        ("safety.safe_action=median", "safety.safe_action", "must be one of 'sample', 'mean', got 'median'"),
     ],
 )
 def test_bad_values_raise_config_errors_naming_the_key(override, key, message):

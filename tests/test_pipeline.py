@@ -73,6 +73,32 @@ def test_the_tasrl_agent_shields_with_a_sample_or_with_pi_safes_mean(run_dir):
         load_agent(run_dir, "tasrl", safe_action="median")
 
 
+def test_evaluations_use_the_runs_safe_action_unless_told_otherwise(run_dir, tmp_path):
+    """Without safe_action, the agent and the summary follow the run's safety.safe_action (recorded in
+    safety/config.json): the default run samples; the same run marked "mean" acts with the mean."""
+    import shutil
+
+    from tasrl_jax.agents import load_agent
+    from tasrl_jax.summary import shield_study
+
+    assert load_agent(run_dir, "tasrl").info["safe_action"] == "sample"
+    assert json.loads((run_dir / "summary.json").read_text())["safe_action"] == "sample"
+    mean_run = tmp_path / "nav1"
+    shutil.copytree(run_dir, mean_run)
+    config_path = mean_run / "safety" / "config.json"
+    saved = json.loads(config_path.read_text())
+    saved["config"]["safety"]["safe_action"] = "mean"
+    config_path.write_text(json.dumps(saved))
+    agent = load_agent(mean_run, "tasrl", threshold=-1e9)  # always π_safe
+    assert agent.info["safe_action"] == "mean" and load_shield(mean_run).safe_action == "mean"
+    obs, task_action = jnp.array([[-50.0, 0.0], [-20.0, 4.5]]), jnp.zeros((2, 2))
+    import jax
+    first, second = (np.asarray(agent.correct(agent.params, obs, task_action, jax.random.PRNGKey(k))[0])
+                     for k in (0, 1))
+    np.testing.assert_array_equal(first, second)
+    assert shield_study(mean_run, episodes=4)["safe_action"] == "mean"
+
+
 def test_the_compilation_cache_option_writes_compiled_programs_and_rejects_a_bad_folder(tmp_path):
     """--compilation-cache DIR makes JAX write each compiled program there (checked in a fresh process,
     since JAX reads the setting at its first compilation); 'off' turns it off; a folder that cannot be
