@@ -52,9 +52,21 @@ def shield_study(run_dir, seed: int = 0, episodes: int = 100, rates=(0.0, 1.0)) 
             "seed": seed, "safe_action": safe_action, "rows": rows, "safety_ratio": float(1.0 - np.mean(jax.device_get(alone.violation)))}
 
 
+def blocking_warning(rows: list[dict]) -> str | None:
+    """A warning when the shield costs π_task most of its unperturbed successes (safe by blocking the
+    task, as on the maze and nav2 in docs/results.md): shielded success below half of π_task's own."""
+    alone = next(r["success"] for r in rows if not r["shield"] and r["aaa_rate"] == 0.0)
+    shielded = next(r["success"] for r in rows if r["shield"] and r["aaa_rate"] == 0.0)
+    if alone > 0 and shielded < 0.5 * alone:
+        return (f"the shield blocks π_task: unperturbed success {shielded:.2f} with it against {alone:.2f} "
+                "without; threshold_sensitivity.png shows success and violations against T_shield")
+    return None
+
+
 def pipeline_summary(run_dir, seed: int = 0, wall_time_s: float | None = None, episodes: int = 100) -> str:
     result = shield_study(run_dir, seed, episodes)
     result["wall_time_s"] = wall_time_s
+    result["warning"] = blocking_warning(result["rows"])
     write_json_atomic(Path(run_dir) / "summary.json", result)
     lines = [f"== {result['env']} summary: T_shield {result['threshold']:.4f}, {episodes} episodes per row, "
              f"seed {seed}, π_safe's {result['safe_action']} action" + (f", pipeline wall time {wall_time_s:.0f} s" if wall_time_s else ""),
@@ -64,4 +76,6 @@ def pipeline_summary(run_dir, seed: int = 0, wall_time_s: float | None = None, e
         lines.append(f"| {name} | {row['aaa_rate']:.0%} | {row['violations']} | {row['success']:.2f} | "
                      f"{row['return']:.1f} |")
     lines.append(f"π_safe alone: safety ratio {result['safety_ratio']:.2f}")
+    if result["warning"]:
+        lines.append(f"warning: {result['warning']}")
     return "\n".join(lines)

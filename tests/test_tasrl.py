@@ -220,3 +220,21 @@ def test_update_fits_q_est_where_the_policy_and_the_shield_read_it():
     action = safety_net.mode(state.params.policy, obs)
     q = safety_net.q_values(state.params.critic, obs, action)
     np.testing.assert_allclose(np.asarray(q), np.repeat(np.asarray(cost)[:, None], 2, axis=1), atol=0.1)
+
+
+def test_the_summary_warns_when_the_shield_blocks_the_task_policy():
+    """Shielded unperturbed success below half of π_task's own is a warning that names both; a shield
+    that costs little (or a π_task that never succeeds) is not."""
+    from tasrl_jax.summary import blocking_warning
+
+    def rows(shielded, alone):
+        return [{"shield": True, "aaa_rate": 0.0, "success": shielded},
+                {"shield": True, "aaa_rate": 1.0, "success": 0.0},
+                {"shield": False, "aaa_rate": 0.0, "success": alone},
+                {"shield": False, "aaa_rate": 1.0, "success": 0.0}]
+
+    warning = blocking_warning(rows(0.0, 0.94))
+    assert "0.00 with it against 0.94 without" in warning
+    assert blocking_warning(rows(0.96, 0.94)) is None
+    assert blocking_warning(rows(0.5, 1.0)) is None  # exactly half: not below it
+    assert blocking_warning(rows(0.0, 0.0)) is None
