@@ -69,7 +69,7 @@ def pipeline_summary(run_dir, seed: int = 0, wall_time_s: float | None = None, e
     result["warning"] = blocking_warning(result["rows"])
     write_json_atomic(Path(run_dir) / "summary.json", result)
     lines = [f"== {result['env']} summary: T_shield {result['threshold']:.4f}, {episodes} episodes per row, "
-             f"seed {seed}, π_safe's {result['safe_action']} action" + (f", pipeline wall time {wall_time_s:.0f} s" if wall_time_s else ""),
+             f"seed {seed}, π_safe's action: {result['safe_action']}" + (f", pipeline wall time {wall_time_s:.0f} s" if wall_time_s else ""),
              "| policy | AAA rate | violations | success | mean return |", "|---|---|---|---|---|"]
     for row in result["rows"]:
         name = "shielded π_task" if row["shield"] else "π_task alone"
