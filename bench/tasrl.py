@@ -150,7 +150,8 @@ def main() -> None:
     seq_rate, seq_steps = sequential(trainer.env, jax.device_get(runner.state.params.policy))
     result = {
         "device": f"{device.platform}:{device.device_kind}",
-        "env": args.env, "num_envs": args.num_envs, "forks": forks, "lanes": lanes, "scan_steps": scan_steps, "networks": args.run or "fresh",
+        "env": args.env, "num_envs": args.num_envs, "forks": forks, "lanes": lanes, "scan_steps": scan_steps,
+        "networks": args.run or "fresh",
         "safety_steps_valid_per_s": float(steps) / seconds,
         "safety_steps_scanned_per_s": env_steps_scanned / seconds,
         "rollout_seconds": seconds, "valid_steps": int(steps),

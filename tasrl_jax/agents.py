@@ -21,8 +21,6 @@ from typing import Any, Callable
 
 import jax.numpy as jnp
 
-from tasrl_jax.config import SAFE_ACTIONS
-
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class Agent:
@@ -65,10 +63,10 @@ def _load_tasrl_agent(env_dir: Path, seed_index: int | None = None, threshold: f
     the maze its learned std stays near the initial 0.1, the whole action box, so a sample can crash
     where the mean does not; docs/results.md); None: the run's safety.safe_action."""
     from tasrl_jax.policy import load_policy
-    from tasrl_jax.shield import load_shield
+    from tasrl_jax.shield import check_safe_action, load_shield
 
-    if safe_action is not None and safe_action not in SAFE_ACTIONS:
-        raise ValueError(f"unknown safe_action {safe_action!r}; known: {', '.join(SAFE_ACTIONS)}")
+    if safe_action is not None:
+        check_safe_action(safe_action)
 
     task = load_policy(env_dir / "task", seed_index=seed_index)
     for needed in ("adversary", "safety"):
@@ -145,7 +143,7 @@ def load_agent(env_dir, name: str, seed_index: int | None = None, safe_action: s
     """The agent `name` trained under `env_dir`; ValueError for an unknown name, FileNotFoundError
     (naming the folder and what exists) for a missing run. seed_index None: each run's selected seed
     (π_task's eval.json "selected_seed"; seed 0 of a baseline run). safe_action: TAS-RL's π_safe in the
-    shield (SAFE_ACTIONS; None: the run's safety.safe_action); the other agents have no π_safe and ignore it."""
+    shield (config.SAFE_ACTIONS; None: the run's safety.safe_action); the other agents have no π_safe and ignore it."""
     _register_baselines()
     if name not in AGENT_LOADERS:
         raise ValueError(f"unknown algorithm {name!r}; known: {', '.join(AGENT_LOADERS)}")

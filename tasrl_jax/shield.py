@@ -63,11 +63,8 @@ def make_shield_fn(safety_networks, adversary_networks) -> Callable:
         obs = jnp.asarray(obs, jnp.float32)
         task_action = jnp.asarray(task_action, jnp.float32)
         q = jnp.min(adversary_networks.q_values(params["adversary"].critic, obs, task_action), axis=-1)
-        if key is None:
-            safe = safety_networks.mode(params["safety"], obs)
-        else:
-            safe = safety_networks.sample(params["safety"], obs, key)[0]
-        return shield_action(task_action, safe, q, threshold)
+        safe_act = safe_act_fn(safety_networks, params["safety"], "mean" if key is None else "sample")
+        return shield_action(task_action, safe_act(obs, key), q, threshold)
 
     return act
 
@@ -109,11 +106,16 @@ def load_shield(run_dir, threshold: float | None = None, seed_index: int = 0) ->
                   safe_action=safety.config.safety.safe_action)
 
 
-def safe_act_fn(safety_networks, policy_params, safe_action: str = "sample") -> Callable:
-    """(obs, key) -> π_safe's action: a sample ("sample", Algorithm 2) or its mean ("mean", key unused)."""
+def check_safe_action(safe_action: str) -> str:
+    """safe_action itself if it is one of SAFE_ACTIONS, else a ValueError naming it and them."""
     if safe_action not in SAFE_ACTIONS:
         raise ValueError(f"unknown safe_action {safe_action!r}; known: {', '.join(SAFE_ACTIONS)}")
-    if safe_action == "mean":
+    return safe_action
+
+
+def safe_act_fn(safety_networks, policy_params, safe_action: str = "sample") -> Callable:
+    """(obs, key) -> π_safe's action: a sample ("sample", Algorithm 2) or its mean ("mean", key unused)."""
+    if check_safe_action(safe_action) == "mean":
         return lambda obs, key: safety_networks.mode(policy_params, obs)
     return lambda obs, key: safety_networks.sample(policy_params, obs, key)[0]
 

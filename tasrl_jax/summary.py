@@ -49,7 +49,8 @@ def shield_study(run_dir, seed: int = 0, episodes: int = 100, rates=(0.0, 1.0)) 
     alone = run_episodes(env, safe_act_fn(safety.networks, safety.params.policy, safe_action),
                          jax.random.fold_in(key, 1), episodes, params)
     return {"env": env.name, "threshold": threshold, "threshold_source": str(run_dir / THRESHOLD_FILE),
-            "seed": seed, "safe_action": safe_action, "rows": rows, "safety_ratio": float(1.0 - np.mean(jax.device_get(alone.violation)))}
+            "seed": seed, "safe_action": safe_action, "rows": rows,
+            "safety_ratio": float(1.0 - np.mean(jax.device_get(alone.violation)))}
 
 
 def blocking_warning(rows: list[dict]) -> str | None:
@@ -69,7 +70,8 @@ def pipeline_summary(run_dir, seed: int = 0, wall_time_s: float | None = None, e
     result["warning"] = blocking_warning(result["rows"])
     write_json_atomic(Path(run_dir) / "summary.json", result)
     lines = [f"== {result['env']} summary: T_shield {result['threshold']:.4f}, {episodes} episodes per row, "
-             f"seed {seed}, π_safe's action: {result['safe_action']}" + (f", pipeline wall time {wall_time_s:.0f} s" if wall_time_s else ""),
+             f"seed {seed}, π_safe's action: {result['safe_action']}"
+             + (f", pipeline wall time {wall_time_s:.0f} s" if wall_time_s else ""),
              "| policy | AAA rate | violations | success | mean return |", "|---|---|---|---|---|"]
     for row in result["rows"]:
         name = "shielded π_task" if row["shield"] else "π_task alone"
