@@ -27,16 +27,20 @@ from pathlib import Path
 from tasrl_jax import compilation_cache
 
 
+def _sac_config(config, stage: str):
+    """The config a SAC stage trains with: its `candidates` seeds when that is more than num_seeds
+    (train several, keep the best; config.py)."""
+    import dataclasses
+
+    candidates = getattr(config, stage).candidates
+    return dataclasses.replace(config, num_seeds=candidates) if candidates > config.num_seeds else config
+
+
 def _sac_stage(stage: str):
     def run(config, out_dir: Path, resume: bool, mesh=None):
-        import dataclasses
-
         from tasrl_jax.sac import run_sac
 
-        candidates = getattr(config, stage).candidates
-        if candidates > config.num_seeds:  # train several, keep the best (config.py: candidates)
-            config = dataclasses.replace(config, num_seeds=candidates)
-        return run_sac(config, stage, out_dir / stage, resume=resume, mesh=mesh)
+        return run_sac(_sac_config(config, stage), stage, out_dir / stage, resume=resume, mesh=mesh)
 
     return run
 
@@ -58,29 +62,69 @@ def _finished(out_dir: Path, stage: str) -> bool:
     return (out_dir / ("threshold.json" if stage == "threshold" else f"{stage}/eval.json")).exists()
 
 
-def _all_stages(config, out_dir: Path, resume: bool, mesh=None):
-    """The whole pipeline; a finished stage's folder is reused, an interrupted one resumed."""
+def _ahead_plan(config, out_dir: Path):
+    """What the pipeline still has to compile, by stage (tasrl_jax.ahead builders, abstract inputs)."""
+    import jax
+
+    from tasrl_jax import summary, threshold
+    from tasrl_jax.sac.train import ahead_builders as sac_builders
+    from tasrl_jax.tasrl.train import ahead_builders as safety_builders
+    from tasrl_jax.tasrl.train import make_safety_trainer
+
+    task, task_params = sac_builders(_sac_config(config, "task"), "task")
+    adversary, adversary_params = sac_builders(_sac_config(config, "adversary"), "adversary")
+    trainer = make_safety_trainer(config)
+    safe_params = jax.eval_shape(trainer.init, jax.random.PRNGKey(0)).state.params.policy
+    later = threshold.ahead_builders(trainer, task_params, adversary_params, safe_params)
+    plan = {"task": task, "adversary": adversary, "threshold": later["threshold"],
+            "safety": safety_builders(config, task_params, adversary_params),
+            "sensitivity": later["sensitivity"],
+            "summary": summary.ahead_builders(trainer, task_params, adversary_params, safe_params)}
+    done = {stage for stage in PIPELINE if _finished(out_dir, stage)}
+    if (out_dir / "threshold_sensitivity.json").exists():
+        done.add("sensitivity")
+    return {stage: builders for stage, builders in plan.items() if stage not in done}
+
+
+def _all_stages(config, out_dir: Path, resume: bool, mesh=None, ahead_workers: int | None = None):
+    """The whole pipeline; a finished stage's folder is reused, an interrupted one resumed. On one
+    device the later stages' programs compile in background threads meanwhile (tasrl_jax.ahead)."""
     import time
 
-    from tasrl_jax import distributed
+    import jax
+
+    from tasrl_jax import ahead, distributed
 
     start = time.perf_counter()
-    for stage in PIPELINE:
-        if _finished(out_dir, stage):
-            print(f"[{config.env}/{stage}] reusing the finished stage in {out_dir}")
-            continue
-        from tasrl_jax.checkpoint import latest_step
+    one_device = not distributed.is_sharded(mesh) and jax.process_count() == 1
+    pending = ahead.start(lambda: _ahead_plan(config, out_dir), ahead_workers if one_device else 0)
 
-        partial = stage != "threshold" and latest_step(out_dir / stage) is not None
-        STAGES[stage](config, out_dir, resume or partial, mesh=mesh)
-        distributed.barrier(f"train.py {stage} done")  # the next stage reads what process 0 wrote
-    from tasrl_jax.threshold import run_sensitivity
-    from tasrl_jax.summary import pipeline_summary
+    def wait(stage):
+        for error in pending.wait(stage):
+            print(f"[{config.env}/{stage}] compiling ahead failed, the stage compiles itself: {error}")
 
-    if not (out_dir / "threshold_sensitivity.json").exists():
-        run_sensitivity(out_dir, seed=config.seed, mesh=mesh)
-        distributed.barrier("train.py sensitivity done")
-    summary = pipeline_summary(out_dir, seed=config.seed, wall_time_s=time.perf_counter() - start)
+    try:
+        for stage in PIPELINE:
+            if _finished(out_dir, stage):
+                print(f"[{config.env}/{stage}] reusing the finished stage in {out_dir}")
+                continue
+            from tasrl_jax.checkpoint import latest_step
+
+            partial = stage != "threshold" and latest_step(out_dir / stage) is not None
+            wait(stage)
+            STAGES[stage](config, out_dir, resume or partial, mesh=mesh)
+            distributed.barrier(f"train.py {stage} done")  # the next stage reads what process 0 wrote
+        from tasrl_jax.threshold import run_sensitivity
+        from tasrl_jax.summary import pipeline_summary
+
+        if not (out_dir / "threshold_sensitivity.json").exists():
+            wait("sensitivity")
+            run_sensitivity(out_dir, seed=config.seed, mesh=mesh)
+            distributed.barrier("train.py sensitivity done")
+        wait("summary")
+        summary = pipeline_summary(out_dir, seed=config.seed, wall_time_s=time.perf_counter() - start)
+    finally:
+        pending.close()
     if distributed.is_primary():
         print(summary)
 
@@ -147,6 +191,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--seeds", type=int, default=None, help="seeds trained at once as a vmap (config num_seeds)")
     parser.add_argument("--seed", type=int, default=None, help="root RNG seed (config seed)")
     compilation_cache.add_argument(parser)
+    parser.add_argument(
+        "--compile-ahead", type=int, default=None, metavar="N",
+        help="--stage all on one device: threads compiling the later stages' programs while earlier ones "
+             "train (default: the cores less one, at most 8; 0: off; needs --compilation-cache)",
+    )
     parser.add_argument("--resume", action="store_true", help="continue from the stage folder's last checkpoint")
     parser.add_argument(
         "--set", action="append", default=[], metavar="KEY=VALUE",
@@ -166,11 +215,13 @@ def main(argv: list[str] | None = None) -> int:
     from tasrl_jax.config import ConfigError, load_config
     from tasrl_jax.sac import NonFiniteError, ResumeError
     from tasrl_jax.tasrl.train import NonFiniteError as SafetyNonFiniteError
+    from tasrl_jax import ahead
     from tasrl_jax.distributed import DeviceError, setup_devices
 
     try:  # before any computation: jax.distributed.initialize must come first
         mesh = setup_devices(args)
         compilation_cache.enable_compilation_cache(args.compilation_cache)
+        ahead.workers(args.compile_ahead)  # a negative count is refused here, before any training
     except (DeviceError, ValueError) as error:
         parser.error(str(error))
 
@@ -184,7 +235,9 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(str(error))
     out_dir = Path(args.out) if args.out else Path("runs") / args.env
     try:
-        if args.algo == DEFAULT_ALGO:
+        if args.algo == DEFAULT_ALGO and args.stage == "all":
+            _all_stages(config, out_dir, args.resume, mesh=mesh, ahead_workers=args.compile_ahead)
+        elif args.algo == DEFAULT_ALGO:
             STAGES[args.stage](config, out_dir, args.resume, mesh=mesh)
         else:
             ALGOS[args.algo](config, out_dir, args.resume, mesh=mesh)

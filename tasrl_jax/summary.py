@@ -15,13 +15,26 @@ import numpy as np
 import envs_mjx
 from tasrl_jax.checkpoint import write_json_atomic
 from tasrl_jax.evaluate import run_episodes
-from tasrl_jax.shield import THRESHOLD_FILE, agents_shielded_policy, read_threshold, safe_act_fn
+from tasrl_jax.shield import THRESHOLD_FILE, read_threshold, safe_act_fn
+
+
+def safe_alone_program(env, params, safety_networks, safe_action: str, episodes: int):
+    """The jitted (safe_policy_params, key) -> violation (episodes,) of π_safe acting alone."""
+
+    def run(safe_params, key):
+        act = safe_act_fn(safety_networks, safe_params, safe_action)
+        return run_episodes(env, act, key, episodes, params).violation
+
+    return jax.jit(run)
 
 
 def shield_study(run_dir, seed: int = 0, episodes: int = 100, rates=(0.0, 1.0)) -> dict:
-    """Violations / success / return with and without the shield at each AAA rate (one jitted call)."""
+    """Violations / success / return with and without the shield at each AAA rate: one call of the
+    threshold sweep's program at T_shield and at T = inf (the shield never switches), so both play
+    the same episodes."""
     from tasrl_jax.policy import load_policy
     from tasrl_jax.tasrl.train import load_safety
+    from tasrl_jax.threshold import sensitivity
 
     run_dir = Path(run_dir)
     threshold = float(read_threshold(run_dir)["threshold"])
@@ -30,27 +43,34 @@ def shield_study(run_dir, seed: int = 0, episodes: int = 100, rates=(0.0, 1.0)) 
     safe_action = safety.config.safety.safe_action
     env = envs_mjx.make(task.env_name)
     params = env.default_params()
-
-    def study(rate, shielded, key):
-        act = agents_shielded_policy((task.networks, task.params), (adversary.networks, adversary.params),
-                                     safety.networks, safety.params.policy, threshold, rate, shielded,
-                                     safe_action=safe_action)
-        stats = run_episodes(env, act, key, episodes, params)
-        return jnp.sum(stats.violation), jnp.mean(stats.success), jnp.mean(stats.episode_return)
-
     key = jax.random.PRNGKey(seed)
+    study = sensitivity(env, params, task, adversary, safety, key, [threshold, np.inf], episodes, rates=rates)
     rows = []
-    for shielded in (True, False):
-        run = jax.jit(jax.vmap(lambda r, k: study(r, shielded, k), in_axes=(0, None)))
-        violations, success, returns = jax.device_get(run(jnp.asarray(rates, jnp.float32), key))
+    for column, shielded in ((0, True), (1, False)):
         for i, rate in enumerate(rates):
-            rows.append({"shield": shielded, "aaa_rate": float(rate), "violations": int(violations[i]),
-                         "success": float(success[i]), "return": float(returns[i]), "episodes": episodes})
-    alone = run_episodes(env, safe_act_fn(safety.networks, safety.params.policy, safe_action),
-                         jax.random.fold_in(key, 1), episodes, params)
+            rows.append({"shield": shielded, "aaa_rate": float(rate), "violations": int(study["violations"][i][column]),
+                         "success": float(study["success"][i][column]), "return": float(study["return"][i][column]),
+                         "episodes": episodes})
+    alone = safe_alone_program(env, params, safety.networks, safe_action, episodes)(
+        safety.params.policy, jax.random.fold_in(key, 1))
     return {"env": env.name, "threshold": threshold, "threshold_source": str(run_dir / THRESHOLD_FILE),
             "seed": seed, "safe_action": safe_action, "rows": rows,
-            "safety_ratio": float(1.0 - np.mean(jax.device_get(alone.violation)))}
+            "safety_ratio": float(1.0 - np.mean(jax.device_get(alone)))}
+
+
+def ahead_builders(trainer, task_params, adversary_params, safe_params, episodes: int = 100) -> list:
+    """tasrl_jax.ahead builders of the summary's programs for a SafetyTrainer's env and networks."""
+    from tasrl_jax import ahead
+    from tasrl_jax.threshold import shielded_grid_program
+
+    env, params, safe_action = trainer.env, trainer.env_params, trainer.config.safe_action
+    key = ahead.abstract(jax.random.PRNGKey(0))
+    grid = shielded_grid_program(env, params, trainer.task_networks, trainer.adversary_networks, trainer.networks,
+                                 safe_action, episodes)
+    alone = safe_alone_program(env, params, trainer.networks, safe_action, episodes)
+    pair = jax.ShapeDtypeStruct((2,), jnp.float32)
+    return [lambda: grid.lower(pair, pair, task_params, adversary_params, safe_params, key).compile(),
+            lambda: alone.lower(safe_params, key).compile()]
 
 
 def blocking_warning(rows: list[dict]) -> str | None:

@@ -101,66 +101,111 @@ def pre_violation_mask(cost: np.ndarray, valid: np.ndarray, steps: int = PRE_VIO
     return (violating_step >= 0) & (t <= violating_step) & (t > violating_step - steps) & valid
 
 
-def collect(env, params, task, adversary, key, episodes: int, beta: float, eta: float, mesh=None):
-    """Play `episodes` episodes, the first half with the behaviour mixture (β, η), the rest with π_adv;
-    returns (Q_adv (T, N), cost (T, N), valid (T, N)). With a mesh (tasrl_jax.distributed) the episodes
-    are split over its devices, padded to a multiple of the device count (padding dropped)."""
+def collect_program(env, params, task_networks, adversary_networks, episodes: int, beta: float, eta: float,
+                    mesh=None):
+    """The jitted (task_params, adversary_params, key) -> (Q_adv, cost, valid) that `collect` runs
+    (parameters are arguments, so one compilation serves every seed and can be made ahead)."""
     from tasrl_jax.tasrl.train import mix_actions
 
-    task_net, adv_net = task.networks, adversary.networks
     total = distributed.padded_size(episodes, mesh)
-
     mixed = jnp.arange(total) < episodes // 2
     beta = jnp.where(mixed, beta, 0.0)
     eta = jnp.where(mixed, eta, 1.0)
 
-    def policy(obs, key):
-        task_key, adv_key, uniform_key, mix_key = jax.random.split(key, 4)
-        action, _ = mix_actions(
-            mix_key,
-            task_net.sample(task.params.policy, obs, task_key)[0],
-            adv_net.sample(adversary.params.policy, obs, adv_key)[0],
-            env.sample_action(uniform_key, obs.shape[:1]),
-            beta, eta,
-        )
-        return action
-
     @jax.jit
-    def run(key):
+    def run(task_params, adversary_params, key):
+        def policy(obs, key):
+            task_key, adv_key, uniform_key, mix_key = jax.random.split(key, 4)
+            action, _ = mix_actions(
+                mix_key,
+                task_networks.sample(task_params.policy, obs, task_key)[0],
+                adversary_networks.sample(adversary_params.policy, obs, adv_key)[0],
+                env.sample_action(uniform_key, obs.shape[:1]),
+                beta, eta,
+            )
+            return action
+
         reset_key, roll_key = jax.random.split(key)
         _, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(reset_key, total), params)
         state = distributed.constrain(state, mesh)
         _, tr = envs_mjx.rollout(env, policy, roll_key, state, params, env.horizon)
-        q = jnp.min(adv_net.q_values(adversary.params.critic, tr.obs, tr.action), axis=-1)
+        q = jnp.min(adversary_networks.q_values(adversary_params.critic, tr.obs, tr.action), axis=-1)
         return q[:, :episodes], tr.cost[:, :episodes], tr.valid[:, :episodes]
 
-    return distributed.fetch(run(distributed.replicate(key, mesh)))
+    return run
 
 
-def sensitivity(env, params, task, adversary, safety, key, thresholds, episodes: int, mesh=None):
-    """Violations, success and mean return of the shielded deterministic π_task for each threshold,
-    under 0 % and 100 % AAA: one vmapped computation over thresholds × rates (the episodes of each
-    split over the devices of `mesh`, if given)."""
+def collect(env, params, task, adversary, key, episodes: int, beta: float, eta: float, mesh=None):
+    """Play `episodes` episodes, the first half with the behaviour mixture (β, η), the rest with π_adv;
+    returns (Q_adv (T, N), cost (T, N), valid (T, N)). With a mesh (tasrl_jax.distributed) the episodes
+    are split over its devices, padded to a multiple of the device count (padding dropped)."""
+    run = collect_program(env, params, task.networks, adversary.networks, episodes, beta, eta, mesh)
+    return distributed.fetch(run(*distributed.replicate((task.params, adversary.params, key), mesh)))
+
+
+def shielded_grid_program(env, params, task_networks, adversary_networks, safety_networks, safe_action: str,
+                          episodes: int, mesh=None):
+    """The jitted (thresholds (K,), rates (R,), task_params, adversary_params, safe_policy_params, key) ->
+    (violations, success, mean return), each (R, K): the shielded deterministic π_task at every
+    threshold × AAA rate, one vmapped computation (the episodes of each split over `mesh`, if given).
+    Every point plays the same episodes (one key); T = inf never switches, i.e. π_task unshielded."""
     from tasrl_jax.evaluate import run_episodes
 
-    def stats(threshold, rate, key):
-        act = agents_shielded_policy((task.networks, task.params), (adversary.networks, adversary.params),
-                                     safety.networks, safety.params.policy, threshold, rate,
-                                     safe_action=safety.config.safety.safe_action)
+    def stats(threshold, rate, task_params, adversary_params, safe_params, key):
+        act = agents_shielded_policy((task_networks, task_params), (adversary_networks, adversary_params),
+                                     safety_networks, safe_params, threshold, rate, safe_action=safe_action)
         result = run_episodes(env, act, key, episodes, params, mesh=mesh)
         return jnp.sum(result.violation), jnp.mean(result.success), jnp.mean(result.episode_return)
 
-    grid = jax.vmap(jax.vmap(stats, in_axes=(0, None, None)), in_axes=(None, 0, None))
-    violations, success, returns = distributed.fetch(jax.jit(grid)(
-        *distributed.replicate((jnp.asarray(thresholds, jnp.float32), jnp.array([0.0, 1.0]), key), mesh)))
+    over_thresholds = jax.vmap(stats, in_axes=(0, None, None, None, None, None))
+    return jax.jit(jax.vmap(over_thresholds, in_axes=(None, 0, None, None, None, None)))
+
+
+def sensitivity(env, params, task, adversary, safety, key, thresholds, episodes: int, mesh=None,
+                rates=(0.0, 1.0)) -> dict:
+    """Violations, success and mean return of the shielded deterministic π_task for each threshold,
+    under each AAA rate (default 0 % and 100 %), as lists indexed [rate][threshold]."""
+    safe_action = safety.config.safety.safe_action
+    run = shielded_grid_program(env, params, task.networks, adversary.networks, safety.networks, safe_action,
+                                episodes, mesh)
+    arguments = (jnp.asarray(thresholds, jnp.float32), jnp.asarray(rates, jnp.float32), task.params,
+                 adversary.params, safety.params.policy, key)
+    violations, success, returns = distributed.fetch(run(*distributed.replicate(arguments, mesh)))
     return {
         "thresholds": np.asarray(thresholds).tolist(),
-        "rates": [0.0, 1.0],
+        "rates": [float(rate) for rate in rates],
         "violations": np.asarray(violations).tolist(),
         "success": np.asarray(success).tolist(),
         "return": np.asarray(returns).tolist(),
         "episodes": episodes,
-        "safe_action": safety.config.safety.safe_action,
+        "safe_action": safe_action,
+    }
+
+
+def sweep_grid(q_adv_range, threshold: float, sweep_points: int) -> np.ndarray:
+    """The sensitivity sweep's thresholds: `sweep_points` evenly over the Q_adv range seen, and T_shield."""
+    low, high = q_adv_range
+    return np.unique(np.concatenate([np.linspace(low, high, sweep_points), [threshold]]))
+
+
+def ahead_builders(trainer, task_params, adversary_params, safe_params, seed_episodes: int = 1000,
+                   sweep_points: int = 21, sweep_episodes: int = 100) -> dict:
+    """tasrl_jax.ahead builders of the threshold stage ("threshold": the collection) and of the
+    sensitivity sweep ("sensitivity"), for a SafetyTrainer's env and networks and abstract parameters."""
+    from tasrl_jax import ahead
+
+    env, params, cfg = trainer.env, trainer.env_params, trainer.config
+    key = ahead.abstract(jax.random.PRNGKey(0))
+    run = collect_program(env, params, trainer.task_networks, trainer.adversary_networks, seed_episodes,
+                          cfg.beta, cfg.eta)
+    grid = shielded_grid_program(env, params, trainer.task_networks, trainer.adversary_networks,
+                                 trainer.networks, cfg.safe_action, sweep_episodes)
+    thresholds = jax.ShapeDtypeStruct((sweep_points + 1,), jnp.float32)  # T_shield is rarely a grid point
+    rates = jax.ShapeDtypeStruct((2,), jnp.float32)
+    return {
+        "threshold": [lambda: run.lower(task_params, adversary_params, key).compile()],
+        "sensitivity": [lambda: grid.lower(thresholds, rates, task_params, adversary_params, safe_params,
+                                           key).compile()],
     }
 
 
@@ -262,8 +307,8 @@ def run_sensitivity(run_dir, seed: int = 0, sweep_points: int = 21, episodes: in
     task, adversary = load_policy(run_dir / "task"), load_policy(run_dir / "adversary")
     safety = load_safety(run_dir / "safety")
     env = envs_mjx.make(adversary.env_name)
-    low, high = result.get("q_adv_range", [0.0, max(1.0, result["threshold"])])
-    grid = np.unique(np.concatenate([np.linspace(low, high, sweep_points), [result["threshold"]]]))
+    grid = sweep_grid(result.get("q_adv_range", [0.0, max(1.0, result["threshold"])]), result["threshold"],
+                      sweep_points)
     sweep = sensitivity(env, env.default_params(), task, adversary, safety,
                         jax.random.fold_in(jax.random.PRNGKey(seed), 1), grid, episodes, mesh=mesh)
     write_json_atomic(run_dir / "threshold_sensitivity.json", sweep)

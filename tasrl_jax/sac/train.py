@@ -39,6 +39,7 @@ import optax
 from flax import struct
 
 import envs_mjx
+from tasrl_jax import ahead
 from tasrl_jax import checkpoint as ckpt
 from tasrl_jax import distributed
 from tasrl_jax.config import Config, SACConfig, config_from_json_dict, config_to_dict
@@ -592,6 +593,26 @@ def compiled(
         raise ValueError(f"unknown compiled function {what!r}")
     _COMPILED[key] = fn
     return fn, time.perf_counter() - start
+
+
+def chunk_lengths(num_iterations: int, log_every: int) -> list[int]:
+    """The chunk lengths a fresh run of num_iterations in chunks of log_every compiles (one, or two
+    with a shorter last chunk)."""
+    return sorted({min(log_every, num_iterations), num_iterations % log_every} - {0})
+
+
+def ahead_builders(config: Config, stage: str) -> tuple[list[Callable[[], Any]], Any]:
+    """The programs a fresh single-device run_sac(config, stage) compiles, as tasrl_jax.ahead builders,
+    and one seed's abstract SACParams (what later stages get from load_policy)."""
+    trainer = make_trainer(config, SAC_STAGES[stage])
+    keys = ahead.abstract(seed_keys(config)[0])
+    runner = jax.eval_shape(jax.vmap(trainer.init), keys)
+    params = jax.eval_shape(jax.vmap(trainer.params), runner)
+    lengths = chunk_lengths(trainer.config.num_iterations, trainer.config.log_every)
+    builders = [partial(compiled, trainer, "init", keys)]
+    builders += [partial(compiled, trainer, "chunk", runner, n) for n in lengths]
+    builders.append(partial(compiled, trainer, "evaluate", (params, keys)))
+    return builders, ahead.unbatched(params)
 
 
 def seed_keys(config: Config) -> tuple[jax.Array, jax.Array]:

@@ -376,6 +376,37 @@ def eval_threshold(config, run_dir: Path) -> tuple[float, str]:
     return float(config.safety.eval_threshold), "config safety.eval_threshold"
 
 
+def _programs(trainer: SafetyTrainer) -> tuple:
+    """The jitted init(key), run(runner, frozen, n) and evaluate(policy_params, frozen, key, threshold,
+    episodes) that run_safety calls. Several devices: every output (runner, metrics, evaluations) is
+    replicated, so the chunk's carry keeps one placement and nothing recompiles."""
+    replicated = {"out_shardings": distributed.replicated_sharding(trainer.mesh)} if trainer.mesh is not None else {}
+    return (jax.jit(trainer.init, **replicated),
+            jax.jit(trainer.run, static_argnums=2, donate_argnums=0, **replicated),
+            jax.jit(trainer.evaluate, static_argnums=4, **replicated))
+
+
+def ahead_builders(config, task_params, adversary_params) -> list:
+    """The programs a fresh single-device run_safety(config, ...) compiles, as tasrl_jax.ahead builders;
+    task_params / adversary_params: one seed's abstract SACParams of each stage."""
+    from tasrl_jax import ahead
+    from tasrl_jax.sac.train import chunk_lengths
+
+    trainer = make_safety_trainer(config)
+    init, chunk, evaluate = _programs(trainer)
+    key = ahead.abstract(jax.random.PRNGKey(0))
+    runner = jax.eval_shape(trainer.init, key)
+    frozen = FrozenAgents(task=task_params, adversary=adversary_params)
+    threshold = jax.ShapeDtypeStruct((), jnp.float32, weak_type=True)  # a Python float at run time
+    cfg = config.safety
+    builders = [lambda: init.lower(key).compile()]
+    builders += [lambda n=n: chunk.lower(runner, frozen, n).compile()
+                 for n in chunk_lengths(cfg.num_iterations, cfg.log_every)]
+    builders.append(lambda: evaluate.lower(runner.state.params.policy, frozen, key, threshold,
+                                           cfg.eval_episodes).compile())
+    return builders
+
+
 def run_safety(config, run_dir, task_dir, adversary_dir, resume: bool = False, log=print, mesh=None):
     """Train π_safe (Algorithm 1) into run_dir (runs/<env>/safety) against the trained task policy in
     task_dir and the adversary in adversary_dir; returns the best evaluation (dict).
@@ -391,9 +422,7 @@ def run_safety(config, run_dir, task_dir, adversary_dir, resume: bool = False, l
     task, adversary = load_policy(task_dir), load_policy(adversary_dir)
     frozen = distributed.replicate(jax.device_put(FrozenAgents(task=task.params, adversary=adversary.params)), mesh)
     trainer = make_safety_trainer(config, mesh=mesh)
-    # Several devices: every output (runner, metrics, evaluations) is replicated, so the chunk's carry
-    # keeps one placement and nothing recompiles.
-    replicated = {"out_shardings": distributed.replicated_sharding(mesh)} if trainer.mesh is not None else {}
+    init, chunk, evaluate = _programs(trainer)
     if not distributed.is_primary():
         log = lambda _line: None
     saved_config = {"learner": LEARNER, "stage": "safety", "config": config_to_dict(config),
@@ -416,13 +445,10 @@ def run_safety(config, run_dir, task_dir, adversary_dir, resume: bool = False, l
     else:
         if ckpt.latest_step(run_dir) is not None:
             raise FileExistsError(f"{run_dir} already holds checkpoints; pass --resume or choose another --out")
-        init = jax.jit(trainer.init, **replicated)
         runner, best_params, best_eval = init(distributed.replicate(train_key, mesh)), None, None
     ckpt.save_config(run_dir, saved_config)
     iteration = int(distributed.fetch(runner.iteration))
     writer = MetricsWriter(run_dir, resume_from=iteration if resume else None)
-    chunk = jax.jit(trainer.run, static_argnums=2, donate_argnums=0, **replicated)
-    evaluate = jax.jit(trainer.evaluate, static_argnums=4, **replicated)
     if iteration == 0:
         log(f"[{label}] {config.num_envs} envs, {trainer.forks_per_iteration} forks per iteration, "
             f"{cfg.num_iterations} iterations x {cfg.updates_per_iteration} updates of batch {cfg.batch_size}; "
