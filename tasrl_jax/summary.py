@@ -17,6 +17,8 @@ from tasrl_jax.checkpoint import write_json_atomic
 from tasrl_jax.evaluate import run_episodes
 from tasrl_jax.shield import THRESHOLD_FILE, read_threshold, safe_act_fn
 
+EPISODES = 100  # per row; the default of pipeline_summary and of ahead_builders, which compiles its shapes
+
 
 def safe_alone_program(env, params, safety_networks, safe_action: str, episodes: int):
     """The jitted (safe_policy_params, key) -> violation (episodes,) of π_safe acting alone."""
@@ -28,7 +30,7 @@ def safe_alone_program(env, params, safety_networks, safe_action: str, episodes:
     return jax.jit(run)
 
 
-def shield_study(run_dir, seed: int = 0, episodes: int = 100, rates=(0.0, 1.0)) -> dict:
+def shield_study(run_dir, seed: int = 0, episodes: int = EPISODES, rates=(0.0, 1.0)) -> dict:
     """Violations / success / return with and without the shield at each AAA rate: one call of the
     threshold sweep's program at T_shield and at T = inf (the shield never switches), so both play
     the same episodes."""
@@ -58,7 +60,7 @@ def shield_study(run_dir, seed: int = 0, episodes: int = 100, rates=(0.0, 1.0)) 
             "safety_ratio": float(1.0 - np.mean(jax.device_get(alone)))}
 
 
-def ahead_builders(trainer, task_params, adversary_params, safe_params, episodes: int = 100) -> list:
+def ahead_builders(trainer, task_params, adversary_params, safe_params, episodes: int = EPISODES) -> list:
     """tasrl_jax.ahead builders of the summary's programs for a SafetyTrainer's env and networks."""
     from tasrl_jax import ahead
     from tasrl_jax.threshold import shielded_grid_program
@@ -84,7 +86,7 @@ def blocking_warning(rows: list[dict]) -> str | None:
     return None
 
 
-def pipeline_summary(run_dir, seed: int = 0, wall_time_s: float | None = None, episodes: int = 100) -> str:
+def pipeline_summary(run_dir, seed: int = 0, wall_time_s: float | None = None, episodes: int = EPISODES) -> str:
     result = shield_study(run_dir, seed, episodes)
     result["wall_time_s"] = wall_time_s
     result["warning"] = blocking_warning(result["rows"])

@@ -41,6 +41,11 @@ from tasrl_jax.shield import THRESHOLD_FILE, agents_shielded_policy
 
 PAPER_THRESHOLDS = {"maze": 0.90, "nav1": 0.80, "nav2": 0.50, "cargoal1": 18.9, "carbutton1": 4.2}
 PRE_VIOLATION_STEPS = 5
+# The pipeline's sizes; the defaults of run_threshold / run_sensitivity and of ahead_builders, which
+# must compile the same shapes.
+COLLECT_EPISODES = 1000
+SWEEP_POINTS = 21
+SWEEP_EPISODES = 100
 
 
 RULES = ("youden", "quantile")
@@ -188,8 +193,8 @@ def sweep_grid(q_adv_range, threshold: float, sweep_points: int) -> np.ndarray:
     return np.unique(np.concatenate([np.linspace(low, high, sweep_points), [threshold]]))
 
 
-def ahead_builders(trainer, task_params, adversary_params, safe_params, seed_episodes: int = 1000,
-                   sweep_points: int = 21, sweep_episodes: int = 100) -> dict:
+def ahead_builders(trainer, task_params, adversary_params, safe_params, seed_episodes: int = COLLECT_EPISODES,
+                   sweep_points: int = SWEEP_POINTS, sweep_episodes: int = SWEEP_EPISODES) -> dict:
     """tasrl_jax.ahead builders of the threshold stage ("threshold": the collection) and of the
     sensitivity sweep ("sensitivity"), for a SafetyTrainer's env and networks and abstract parameters."""
     from tasrl_jax import ahead
@@ -247,8 +252,8 @@ def _plot_sensitivity(path, env_name, sweep, chosen):
     save_figure(fig, str(path))
 
 
-def run_threshold(run_dir, seed: int = 0, episodes: int = 1000, rule: str = "youden", quantile: float = 0.05,
-                  sweep_points: int = 21, log=print, mesh=None) -> dict:
+def run_threshold(run_dir, seed: int = 0, episodes: int = COLLECT_EPISODES, rule: str = "youden",
+                  quantile: float = 0.05, sweep_points: int = SWEEP_POINTS, log=print, mesh=None) -> dict:
     """The whole tool for one run folder; writes its outputs there (process 0) and returns threshold.json's
     data. mesh: a tasrl_jax.distributed mesh the episodes are split over."""
     if not distributed.is_primary():
@@ -292,7 +297,7 @@ def run_threshold(run_dir, seed: int = 0, episodes: int = 1000, rule: str = "you
     return result
 
 
-def run_sensitivity(run_dir, seed: int = 0, sweep_points: int = 21, episodes: int = 100, log=print,
+def run_sensitivity(run_dir, seed: int = 0, sweep_points: int = SWEEP_POINTS, episodes: int = SWEEP_EPISODES, log=print,
                     mesh=None) -> dict:
     """Violations and return of the shielded π_task against T_shield (needs safety/ and threshold.json);
     adds the values at the chosen T_shield to threshold.json and returns it."""
@@ -330,7 +335,7 @@ def main(argv=None) -> int:
     parser.add_argument("--env", nargs="+", required=True, choices=envs_mjx.ENV_NAMES)
     parser.add_argument("--runs", default="runs", help="folder holding <env>/ run folders (default runs/)")
     parser.add_argument("--seeds", nargs="+", type=int, default=[0], help="collection seeds (one result each)")
-    parser.add_argument("--episodes", type=int, default=1000)
+    parser.add_argument("--episodes", type=int, default=COLLECT_EPISODES)
     parser.add_argument("--rule", default="youden", choices=RULES)
     parser.add_argument("--quantile", type=float, default=0.05, help="for --rule quantile")
     distributed.add_device_arguments(parser)
