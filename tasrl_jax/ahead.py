@@ -59,8 +59,9 @@ class Pending:
         compiles them itself, and a real problem shows there with its own traceback)."""
         if self._planned is None:
             return []
-        if self._planned.exception() is not None:
-            return [f"planning: {type(self._planned.exception()).__name__}: {self._planned.exception()}"]
+        failed = self._planned.exception()
+        if failed is not None:
+            return [f"planning: {type(failed).__name__}: {failed}"]
         errors = []
         for future in self._planned.result().get(stage, []):
             error = future.exception()
