@@ -142,8 +142,9 @@ baselines:           # RP, LR, RSPO, RCPO, SQRL, RRL-MF (tasrl_jax/baselines): e
   rspo_multiplier: 200.0        # Table 4: RSPO lambda (lambda_0 of the schedule decaying to 0)
   rcpo_multiplier: 50.0        # Table 4: RCPO lambda (initial)
   sqrl_multiplier: 100.0        # Table 4: SQRL lambda (its Lagrangian's initial nu)
-  # Not in Table 4 (the dual step): chosen so a multiplier can move by about its initial value over
-  # the run's 1000 x 4 = 4000 gradient steps at a constraint gap |E[Q_risk] - eps| of 0.3.
+  # Not in Table 4 (the dual step): chosen so a multiplier could move by about its initial value over
+  # 1000 x 4 = 4000 gradient steps at a constraint gap |E[Q_risk] - eps| of 0.3, the task stage's
+  # length then. It now has 6000 x 4 = 24 000 steps, so a multiplier can move up to ~7x as far.
   multiplier_lr: 0.1
   sqrl_samples: 100               # N actions of pi per state for the rejection sampling (our choice)
   # SQRL's pre-training on exploration data (the paper gives no size): uniform random actions for
