@@ -217,6 +217,10 @@ class SafetyConfig:
     safe_action: π_safe's action wherever it is evaluated (training evaluation, threshold sweep,
         summary, eval.py): "sample" (Algorithm 2's a ~ π_safe(s)) or "mean" (its mean action, as
         π_task is evaluated). Training always samples.
+    clip_samples: clip π_safe's samples into the env's action box before anything reads them (the
+        safety rollouts, Q_est's regression input and target, π_safe's loss), so Q_est and Q_adv are
+        read at the action the env executes (it clips) instead of extrapolated outside the box.
+        False reproduces the public code's unclipped Gaussian.
     """
 
     hidden_sizes: tuple[int, ...] = (512, 512)
@@ -241,6 +245,7 @@ class SafetyConfig:
     eval_episodes: int = 100
     eval_threshold: float = 0.8
     safe_action: str = "sample"
+    clip_samples: bool = False
 
     def __post_init__(self):
         for name in ("hidden_sizes", "vae_hidden_sizes"):

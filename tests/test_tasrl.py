@@ -85,6 +85,25 @@ def test_a_policy_step_lowers_the_estimated_risk_on_a_fixed_critic():
     assert mean_risk(policy) < 0.5 * before
 
 
+def test_clip_samples_keeps_pi_safe_samples_in_the_action_box_with_the_gaussian_log_density():
+    env = envs_mjx.make("maze")  # box [-0.1, 0.1]^2; std 1 puts most samples outside it
+    obs = jax.random.normal(KEY, (512, 2)) * 0.1
+    nets = {clip: make_safety_networks(SafetyConfig(hidden_sizes=(8,), initial_log_std=0.0, clip_samples=clip),
+                                       2, 2, env.action_low, env.action_high) for clip in (False, True)}
+    params = nets[False].init(KEY)
+    raw, raw_log_prob = nets[False].sample(params.policy, obs, KEY)
+    clipped, clipped_log_prob = nets[True].sample(params.policy, obs, KEY)
+    outside = np.abs(np.asarray(raw)) > 0.1
+    assert outside.mean() > 0.5
+    np.testing.assert_allclose(clipped, np.clip(raw, -0.1, 0.1))
+    np.testing.assert_allclose(clipped_log_prob, raw_log_prob)
+    # Only in-box coordinates carry a gradient: d a / d log_std = a - mean inside the box, 0 outside.
+    mean = nets[False].mode(params.policy, obs)
+    per_dim = jax.jacobian(lambda p: jnp.sum(nets[True].sample(p, obs, KEY)[0], axis=0))(params.policy)
+    expected = np.sum(np.where(outside, 0.0, np.asarray(raw - mean)), axis=0)
+    np.testing.assert_allclose(np.diag(np.asarray(per_dim["params"]["log_std"])), expected, rtol=1e-5, atol=1e-6)
+
+
 def test_masked_replay_add_packs_valid_rows_and_keeps_the_newest():
     buffer = replay_init({"x": jnp.zeros(())}, 4)
     rows = {"x": jnp.arange(6, dtype=jnp.float32)}

@@ -67,6 +67,7 @@ class SafetyNetworks:
     observation_size: int
     action_size: int
     observation_scale: tuple[float, ...]
+    clip_samples: bool = False
 
     def normalise(self, obs):
         return normalise(obs, self.observation_scale)
@@ -82,8 +83,14 @@ class SafetyNetworks:
         )
 
     def sample(self, policy_params, obs, key):
+        """(a, log π_safe(a | s)) with a re-parameterised; with clip_samples a is clipped into the action
+        box (no gradient through a clipped coordinate) and the log-density stays the Gaussian's."""
         mean, log_std = self.policy_module.apply(policy_params, self.normalise(obs))
-        return gaussian_sample(key, mean, log_std)
+        action, log_prob = gaussian_sample(key, mean, log_std)
+        if self.clip_samples:
+            module = self.policy_module
+            action = jnp.clip(action, jnp.asarray(module.action_low), jnp.asarray(module.action_high))
+        return action, log_prob
 
     def mode(self, policy_params, obs):
         return self.policy_module.apply(policy_params, self.normalise(obs))[0]
@@ -113,4 +120,5 @@ def make_safety_networks(config, observation_size: int, action_size: int, action
         observation_size=int(observation_size),
         action_size=int(action_size),
         observation_scale=tuple(float(x) for x in (observation_scale or (1.0,) * observation_size)),
+        clip_samples=bool(config.clip_samples),
     )
