@@ -117,6 +117,11 @@ safety:              # π_safe, Q_est, VAE: TAS-RL's Algorithm 1 (Table 3)
   buffer_capacity: 1000000
   num_iterations: 20         # π_safe was safe (safety ratio 1.00) from iteration 3-17 in our nav1 runs
   log_every: 1
+  # Added: a checkpoint every 5 iterations (the default is only at the end). This stage runs 13-25 min
+  # on the 2-core CPU, and a run stopped before its end had nothing to resume from or to evaluate. The
+  # checkpoints do not change the run: iterations 1-20 were the same to the last digit with and without
+  # them (seed 1, session 13).
+  checkpoint_every: 5
   eval_every: 1              # evaluation keeps the best model (shielded violations at AAA 0 % + 100 %)
   eval_episodes: 100
   # Changed from "sample" (Algorithm 2's a ~ pi_safe(s)): pi_safe's action in every evaluation is its
