@@ -133,9 +133,9 @@ safety:              # π_safe, Q_est, VAE: TAS-RL's Algorithm 1 (Table 3)
   # Changed from false (the public code): pi_safe's samples are clipped into the action box before
   # Q_est, Q_adv and pi_safe's loss read them. With std 0.1 the Gaussian covers the whole +-0.1 box,
   # so over half the samples lay outside it, where both critics only extrapolate, and pi_safe's mean
-  # did not follow Q_est: on seed 1 (session 13) argmin_a Q_est was safe (shielded 0 / 0) while pi_safe's mean
-  # crashed (1 / 2 fresh, 4 / 3 on a held-out key). Clipped, the same run gave 0 / 0 on both
-  # (docs/results.md, session 13).
+  # did not follow Q_est: on seed 1 (session 13) argmin_a Q_est was safe (shielded 0 / 0) while
+  # pi_safe's mean crashed (1 / 2 fresh, 4 / 3 on a held-out key). Clipped, the same run gave 0 / 0 on
+  # both (docs/results.md, session 13).
   clip_samples: true
 
 baselines:           # RP, LR, RSPO, RCPO, SQRL, RRL-MF (tasrl_jax/baselines): each is the task section's
