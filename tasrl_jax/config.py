@@ -30,6 +30,7 @@ CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 ACTIVATIONS = ("relu", "tanh", "elu", "gelu", "swish")
 # π_safe's action in evaluation (SafetyConfig.safe_action): Algorithm 2's sample, or its mean.
 SAFE_ACTIONS = ("sample", "mean")
+LOOKAHEAD_FROM = ("next_obs", "model")  # tasrl_jax.tasrl.losses.critic_target
 SAC_OBJECTIVES = ("reward", "cost")
 
 
@@ -206,7 +207,9 @@ class SafetyConfig:
         auto-encoder).
     beta (β): probability that a behaviour action comes from π_task; eta (η): else from π_adv with this
         probability, else uniform.
-    lookahead: m, the VAE look-ahead steps in the Q_est target; fork_every: fork the behaviour envs at
+    lookahead: m, the VAE look-ahead steps in the Q_est target; lookahead_from: where they start,
+        "next_obs" (SPEC §3: the stored s') or "model" (VAE(s, a) for the sampled a, so the target
+        follows that action beyond one step); fork_every: fork the behaviour envs at
         every k-th step (1 = every step, as the paper).
     batch_size / updates_per_iteration: each update step draws one batch for the VAE, Q_est and π_safe.
     buffer_capacity: D_safe's size (the newest transitions are kept).
@@ -234,6 +237,7 @@ class SafetyConfig:
     beta: float = 0.7
     eta: float = 0.5
     lookahead: int = 2
+    lookahead_from: str = "next_obs"
     fork_every: int = 1
     batch_size: int = 256
     updates_per_iteration: int = 64
@@ -261,6 +265,7 @@ class SafetyConfig:
         _check_positive("vae_beta_kl", self.vae_beta_kl, allow_zero=True)
         _check_choice("safe_action", self.safe_action, SAFE_ACTIONS)
         _check_positive("lookahead", self.lookahead, allow_zero=True)
+        _check_choice("lookahead_from", self.lookahead_from, LOOKAHEAD_FROM)
         _check_range("beta", self.beta, 0.0, 1.0)
         _check_range("eta", self.eta, 0.0, 1.0)
         if self.buffer_capacity < self.batch_size:

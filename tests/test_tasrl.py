@@ -47,6 +47,31 @@ def test_critic_target_matches_a_hand_computed_look_ahead():
     np.testing.assert_allclose(short, np.asarray(batch.cost)[:, None] + q(s, a0), rtol=1e-6)
 
 
+def test_critic_target_look_ahead_from_the_model_follows_the_sampled_action():
+    """Same probe, lookahead_from="model": ŝ_0 = VAE(s, a0) = s + a0 instead of the stored s'."""
+    batch = batch_of()
+    safe = lambda obs, key: 0.1 * obs
+    heads = lambda obs, a: jnp.stack([obs.sum(-1) + a.sum(-1), 2.0 * obs.sum(-1)], -1)
+    predict = lambda obs, a: obs + a
+    _, target = critic_target(batch, KEY, safe, heads, predict, lookahead=2, lookahead_from="model")
+    s = np.asarray(batch.obs)
+    a0 = 0.1 * s
+    h0 = s + a0
+    a1 = 0.1 * h0
+    h1 = h0 + a1
+    a2 = 0.1 * h1
+    h2 = h1 + a2
+    q = lambda x, a: np.stack([x.sum(-1) + a.sum(-1), 2.0 * x.sum(-1)], -1)
+    np.testing.assert_allclose(target, np.asarray(batch.cost)[:, None] + q(s, a0) + q(h1, a1) + q(h2, a2), rtol=1e-5)
+    # The stored s' (s + 1 here) no longer enters: changing it leaves the target as it was.
+    moved = batch._replace(next_obs=batch.next_obs + 5.0)
+    np.testing.assert_allclose(critic_target(moved, KEY, safe, heads, predict, 2, "model")[1], target, rtol=1e-6)
+    with pytest.raises(ValueError, match="lookahead_from"):
+        critic_target(batch, KEY, safe, heads, predict, 2, "buffer")
+    with pytest.raises(Exception, match="lookahead_from"):
+        SafetyConfig(lookahead_from="buffer")
+
+
 def test_critic_loss_pairs_each_head_with_its_own_target():
     apply = lambda params, obs, a: jnp.broadcast_to(params, (obs.shape[0], 2))
     target = jnp.array([[1.0, 3.0]] * 4)

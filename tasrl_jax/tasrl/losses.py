@@ -4,8 +4,9 @@ Each takes plain functions for the frozen adversary (Q_adv heads, π_adv samplin
 checked on probe problems with hand-made critics. A batch is a `SafetyTransition` of shape (N, ...).
 
 (i)   VAE:   MSE(decoder(z), s') + β_KL · KL(q(z | s, a) ‖ N(0, I))
-(ii)  Q_est: y_i = C + Q_adv,i(s, a) + Σ_{k=1..m} Q_adv,i(ŝ_k, a_k),  a ~ π_safe(s), ŝ_0 = s',
-             a_k ~ π_safe(ŝ_{k−1}), ŝ_k = VAE(ŝ_{k−1}, a_k); loss = Σ_i MSE(Q_est,i(s, a), y_i)
+(ii)  Q_est: y_i = C + Q_adv,i(s, a) + Σ_{k=1..m} Q_adv,i(ŝ_k, a_k),  a ~ π_safe(s), ŝ_0 = s'
+             (or ŝ_0 = VAE(s, a) with lookahead_from="model"), a_k ~ π_safe(ŝ_{k−1}),
+             ŝ_k = VAE(ŝ_{k−1}, a_k); loss = Σ_i MSE(Q_est,i(s, a), y_i)
 (iii) π_safe: mean( max_i Q_est,i(s, a) − log π_safe(a | s) − log π_adv(a_adv | s) ),
              a ~ π_safe(s) re-parameterised, a_adv ~ π_adv(s)
 """
@@ -16,6 +17,8 @@ from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+
+from tasrl_jax.config import LOOKAHEAD_FROM
 
 
 class SafetyTransition(NamedTuple):
@@ -44,16 +47,23 @@ def critic_target(
     adversary_heads: Callable,
     predict: Callable,
     lookahead: int,
+    lookahead_from: str = "next_obs",
 ) -> tuple[jax.Array, jax.Array]:
     """The Q_est regression input action a ~ π_safe(s) and the targets y, (N, A) and (N, heads).
 
     safe_sample(obs, key) -> action; adversary_heads(obs, action) -> (N, heads) (each Q_adv head);
     predict(obs, action) -> next obs (the VAE). No gradient flows through y.
+
+    lookahead_from "next_obs" (SPEC §3, the public code): ŝ_0 is the stored s', which the stored
+    action reached, so y depends on the fresh a only through Q_adv(s, a). "model": ŝ_0 = VAE(s, a),
+    so the look-ahead follows a and y also carries where π_safe goes after it.
     """
+    if lookahead_from not in LOOKAHEAD_FROM:
+        raise ValueError(f"lookahead_from must be one of {LOOKAHEAD_FROM}, got {lookahead_from!r}")
     keys = jax.random.split(key, lookahead + 1)
     action = safe_sample(batch.obs, keys[0])
     target = batch.cost[:, None] + adversary_heads(batch.obs, action)
-    state = batch.next_obs
+    state = batch.next_obs if lookahead_from == "next_obs" else predict(batch.obs, action)
     for k in range(1, lookahead + 1):
         next_action = safe_sample(state, keys[k])
         state = predict(state, next_action)

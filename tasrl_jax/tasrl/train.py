@@ -211,6 +211,7 @@ class SafetyTrainer:
             adversary_heads=self.adversary_heads(frozen),
             predict=lambda obs, a: nets.predict(vae_params, obs, a),
             lookahead=cfg.lookahead,
+            lookahead_from=cfg.lookahead_from,
         )
         action = jax.lax.stop_gradient(action)
         # nets.q_values, as π_safe's loss and every reader of Q_est: it normalises the observations
