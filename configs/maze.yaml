@@ -109,6 +109,14 @@ safety:              # π_safe, Q_est, VAE: TAS-RL's Algorithm 1 (Table 3)
   vae_beta_kl: 0.0           # SPEC §3: 0 reproduces the public code (a deterministic auto-encoder)
   critic_lr: 3.0e-4
   lookahead: 2               # m, SPEC §3
+  # Changed from "next_obs" (SPEC §3, the public code: the look-ahead starts at the stored s'): then
+  # Q_est's target depends on the sampled action only through Q_adv(s, a), and π_safe followed
+  # Q_adv's one-step argmin, which from the start box is the (-0.1, -0.1) corner, away from where
+  # π_adv drives: π_safe ran into the left wall from every state (safety ratio 0.00 in iterations
+  # 3-11 of seed 1 and 13 of seed 0's first 14). "model" starts it at VAE(s, a), so the target sees
+  # where the action leads: 0.00 in iterations 2-5 of seed 1 and 1-3 of seed 0, and 0.99-1.00 from
+  # iteration 6 (seed 1) and 4 (seeds 0 and 2) to the end (session 15, docs/results.md).
+  lookahead_from: model
   fork_every: 1              # fork at every behaviour step, as the paper
   # Changed from batch 64 and 2 updates per behaviour episode (public code): one iteration forks
   # num_envs x 100 states and writes up to ~1.3 M transitions, so 64 updates of 256 per iteration.

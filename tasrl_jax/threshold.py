@@ -23,6 +23,15 @@ version took the 5 % quantile of the pre-violation values alone (`--rule quantil
 put T_shield among the safe values (the shield took over 54 % of safe steps and the shielded π_task
 never reached the goal), which is why the safe values now take part in the choice. threshold.json
 reports both shares; a safe share above one half is a warning.
+
+Unblocking (`unblocked_threshold`, after the sweep): the histogram rule knows nothing of the task, and
+on the maze (seed 2, session 15) its T_shield sat just below the Q_adv that π_task's passage through
+the second gap reads: the shield turned π_task back at every try (success 0.00, no violations). When
+the sweep shows that blocking at the rule's T (shielded success at AAA 0 % below half of the sweep's
+best, the summary's blocking criterion), T_shield moves up to the middle of the first run of sweep
+thresholds above it that are not blocked and have no more shielded violations (AAA 0 % + 100 %) than
+the rule's T; with no such run it stays. threshold.json keeps the rule's value as
+"histogram_threshold" and says why it moved.
 """
 
 from __future__ import annotations
@@ -297,10 +306,36 @@ def run_threshold(run_dir, seed: int = 0, episodes: int = COLLECT_EPISODES, rule
     return result
 
 
+def unblocked_threshold(sweep: dict, threshold: float) -> tuple[float, str | None]:
+    """T_shield after the sweep (module docstring, "Unblocking"): `threshold` itself unless the sweep
+    shows the shield blocking π_task there; returns (T_shield, why it moved or None)."""
+    thresholds = list(sweep["thresholds"])
+    success = np.asarray(sweep["success"][0], float)  # AAA 0 %
+    violations = np.asarray(sweep["violations"], int).sum(0)  # AAA 0 % + 100 %
+    at = thresholds.index(threshold)
+    unblocked = success >= 0.5 * success.max()
+    if unblocked[at] or success.max() == 0:
+        return threshold, None
+    good = unblocked & (violations <= violations[at]) & (np.arange(len(thresholds)) > at)
+    if not good.any():
+        return threshold, None
+    first = int(np.argmax(good))
+    last = first
+    while last + 1 < len(good) and good[last + 1]:
+        last += 1
+    chosen = thresholds[(first + last) // 2]
+    return float(chosen), (
+        f"moved from the histogram rule's {threshold:.4f}, where the shield blocked pi_task (success "
+        f"{success[at]:.2f} against the sweep's best {success.max():.2f}), to the middle of "
+        f"[{thresholds[first]:.4f}, {thresholds[last]:.4f}], the first sweep thresholds above it with success "
+        f">= half the best and no more shielded violations ({violations[at]})")
+
+
 def run_sensitivity(run_dir, seed: int = 0, sweep_points: int = SWEEP_POINTS, episodes: int = SWEEP_EPISODES, log=print,
-                    mesh=None) -> dict:
+                    mesh=None, unblock: bool = True) -> dict:
     """Violations and return of the shielded π_task against T_shield (needs safety/ and threshold.json);
-    adds the values at the chosen T_shield to threshold.json and returns it."""
+    adds the values at the chosen T_shield to threshold.json and returns it. unblock: move T_shield
+    by `unblocked_threshold` when the shield blocks π_task at the histogram rule's value."""
     if not distributed.is_primary():
         log = lambda _line: None
     from tasrl_jax.policy import load_policy
@@ -309,14 +344,17 @@ def run_sensitivity(run_dir, seed: int = 0, sweep_points: int = SWEEP_POINTS, ep
 
     run_dir = Path(run_dir)
     result = read_threshold(run_dir)
+    base = result.setdefault("histogram_threshold", result["threshold"])  # the rule's pick, kept on reruns
     task, adversary = load_policy(run_dir / "task"), load_policy(run_dir / "adversary")
     safety = load_safety(run_dir / "safety")
     env = envs_mjx.make(adversary.env_name)
-    grid = sweep_grid(result.get("q_adv_range", [0.0, max(1.0, result["threshold"])]), result["threshold"],
-                      sweep_points)
+    grid = sweep_grid(result.get("q_adv_range", [0.0, max(1.0, base)]), base, sweep_points)
     sweep = sensitivity(env, env.default_params(), task, adversary, safety,
                         jax.random.fold_in(jax.random.PRNGKey(seed), 1), grid, episodes, mesh=mesh)
     write_json_atomic(run_dir / "threshold_sensitivity.json", sweep)
+    result["threshold"], result["moved"] = unblocked_threshold(sweep, base) if unblock else (base, None)
+    if result["moved"]:
+        log(f"[{env.name}/threshold] T_shield {result['threshold']:.4f}: {result['moved']}")
     if distributed.is_primary():
         _plot_sensitivity(run_dir / "threshold_sensitivity.png", env.name, sweep, result["threshold"])
     at = sweep["thresholds"].index(result["threshold"])

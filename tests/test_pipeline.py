@@ -23,6 +23,11 @@ def test_every_stage_leaves_its_files(run_dir):
         assert (run_dir / path).exists(), path
     threshold = json.loads((run_dir / "threshold.json").read_text())
     assert threshold["paper_threshold"] == 0.8 and np.isfinite(threshold["threshold"])
+    # The sweep only ever moves T_shield up from the histogram rule's value, and says why when it does.
+    if threshold["moved"] is None:
+        assert threshold["threshold"] == threshold["histogram_threshold"]
+    else:
+        assert threshold["threshold"] > threshold["histogram_threshold"] and "blocked" in threshold["moved"]
 
 
 def test_the_shield_beats_no_shield_under_full_aaa(run_dir):

@@ -14,7 +14,7 @@ from tasrl_jax.shield import shield_action
 from tasrl_jax.tasrl.losses import SafetyTransition, critic_loss, critic_target, policy_loss, vae_loss
 from tasrl_jax.tasrl.networks import make_safety_networks
 from tasrl_jax.tasrl.train import ADVERSARY, TASK, UNIFORM, FrozenAgents, SafetyTrainer, mix_actions
-from tasrl_jax.threshold import pick_threshold, pre_violation_mask
+from tasrl_jax.threshold import pick_threshold, pre_violation_mask, unblocked_threshold
 
 KEY = jax.random.PRNGKey(0)
 
@@ -192,6 +192,29 @@ def test_threshold_rules_on_synthetic_histograms():
         pick_threshold(np.array([]), safe)
     with pytest.raises(ValueError, match="youden, quantile"):
         pick_threshold(pre, safe, rule="median")
+
+
+def test_unblocking_moves_a_blocking_threshold_to_the_middle_of_the_first_good_run():
+    # A sweep shaped like the maze's seed 2 (session 15): blocked up to 0.3, safe and unblocked from
+    # 0.37 to 0.51, violations from 0.58 on.
+    thresholds = [0.1, 0.195, 0.3, 0.37, 0.44, 0.51, 0.58, 0.65, 1.1]
+    sweep = {"thresholds": thresholds,
+             "success": [[0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0, 0.98, 0.9], [0.0] * 9],
+             "violations": [[0, 0, 0, 0, 0, 0, 0, 2, 10], [0, 0, 0, 0, 0, 0, 2, 6, 100]]}
+    moved, why = unblocked_threshold(sweep, 0.195)
+    assert moved == 0.44 and "0.1950" in why
+    # Not blocked at the rule's value (success 1.0 >= half the best): it stays.
+    assert unblocked_threshold(sweep, 0.37) == (0.37, None)
+    # Only thresholds with no more violations than the rule's value count: with 1 violation at 0.195
+    # the run is still 0.37-0.51 (0.58 has 2).
+    one = {**sweep, "violations": [[0, 1, 0, 0, 0, 0, 0, 2, 10], [0, 0, 0, 0, 0, 0, 2, 6, 100]]}
+    assert unblocked_threshold(one, 0.195)[0] == 0.44
+    # Nothing unblocked above it without more violations: it stays, and the summary's warning remains.
+    unsafe = {**sweep, "violations": [[0, 0, 0, 1, 1, 1, 1, 2, 10], [0] * 9]}
+    assert unblocked_threshold(unsafe, 0.195) == (0.195, None)
+    # A task that never succeeds is not "blocked" by the shield.
+    never = {**sweep, "success": [[0.0] * 9, [0.0] * 9]}
+    assert unblocked_threshold(never, 0.195) == (0.195, None)
 
 
 def test_pre_violation_mask_takes_the_last_five_steps():
