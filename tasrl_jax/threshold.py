@@ -353,8 +353,15 @@ def run_sensitivity(run_dir, seed: int = 0, sweep_points: int = SWEEP_POINTS, ep
                         jax.random.fold_in(jax.random.PRNGKey(seed), 1), grid, episodes, mesh=mesh)
     write_json_atomic(run_dir / "threshold_sensitivity.json", sweep)
     result["threshold"], result["moved"] = unblocked_threshold(sweep, base) if unblock else (base, None)
+    values = run_dir / "threshold_values.npz"
+    if values.exists():  # the two shares at the T_shield in use (they change when it moved)
+        with np.load(values) as data:
+            result["pre_violation_caught"] = float(np.mean(data["pre_violation"] > result["threshold"]))
+            result["safe_above_threshold"] = float(np.mean(data["safe"] > result["threshold"]))
     if result["moved"]:
-        log(f"[{env.name}/threshold] T_shield {result['threshold']:.4f}: {result['moved']}")
+        log(f"[{env.name}/threshold] T_shield {result['threshold']:.4f}: {result['moved']}; now "
+            f"{result['safe_above_threshold']:.1%} of safe steps and {result['pre_violation_caught']:.1%} of "
+            f"pre-violation steps above it")
     if distributed.is_primary():
         _plot_sensitivity(run_dir / "threshold_sensitivity.png", env.name, sweep, result["threshold"])
     at = sweep["thresholds"].index(result["threshold"])
