@@ -75,12 +75,18 @@ def ahead_builders(trainer, task_params, adversary_params, safe_params, episodes
             lambda: alone.lower(safe_params, key).compile()]
 
 
+def shield_blocks(shielded_success, reference_success):
+    """The shield blocks π_task (safe by stopping the task, as on the maze and nav2 in
+    docs/results.md): shielded success below half of a reference one; elementwise on arrays."""
+    return (reference_success > 0) & (shielded_success < 0.5 * reference_success)
+
+
 def blocking_warning(rows: list[dict]) -> str | None:
-    """A warning when the shield costs π_task most of its unperturbed successes (safe by blocking the
-    task, as on the maze and nav2 in docs/results.md): shielded success below half of π_task's own."""
+    """A warning when the shield blocks π_task (`shield_blocks`, against π_task's own unperturbed
+    success)."""
     alone = next(r["success"] for r in rows if not r["shield"] and r["aaa_rate"] == 0.0)
     shielded = next(r["success"] for r in rows if r["shield"] and r["aaa_rate"] == 0.0)
-    if alone > 0 and shielded < 0.5 * alone:
+    if shield_blocks(shielded, alone):
         return (f"the shield blocks π_task: unperturbed success {shielded:.2f} with it against {alone:.2f} "
                 "without; threshold_sensitivity.png shows success and violations against T_shield")
     return None

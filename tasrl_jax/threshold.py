@@ -47,6 +47,7 @@ import envs_mjx
 from tasrl_jax import distributed
 from tasrl_jax.checkpoint import write_json_atomic
 from tasrl_jax.shield import THRESHOLD_FILE, agents_shielded_policy
+from tasrl_jax.summary import shield_blocks
 
 PAPER_THRESHOLDS = {"maze": 0.90, "nav1": 0.80, "nav2": 0.50, "cargoal1": 18.9, "carbutton1": 4.2}
 PRE_VIOLATION_STEPS = 5
@@ -58,6 +59,14 @@ SWEEP_EPISODES = 100
 
 
 RULES = ("youden", "quantile")
+
+
+def _share_above(sorted_values: np.ndarray, threshold):
+    """The share of `sorted_values` strictly above `threshold` (a scalar or an array of them); NaN
+    for no values."""
+    if sorted_values.size == 0:
+        return np.full(np.shape(threshold), np.nan)
+    return 1.0 - np.searchsorted(sorted_values, threshold, side="right") / sorted_values.size
 
 
 def pick_threshold(pre_violation: np.ndarray, safe: np.ndarray, rule: str = "youden",
@@ -79,21 +88,20 @@ def pick_threshold(pre_violation: np.ndarray, safe: np.ndarray, rule: str = "you
         raise ValueError(f"unknown threshold rule {rule!r}; choose one of {', '.join(RULES)}")
     if not 0.0 <= quantile < 1.0:
         raise ValueError(f"quantile must lie in [0, 1), got {quantile}")
-    above = lambda values, t: 1.0 - np.searchsorted(values, t, side="right") / values.size
     if rule == "youden":
         if safe.size == 0:
             raise ValueError("the youden rule needs Q_adv values of safe steps; none were observed")
         # J only changes at observed values; a T just below a pre-violation value still catches it.
         candidates = np.unique(np.concatenate([pre_violation, safe]))
-        j = above(pre_violation, candidates) - above(safe, candidates)
+        j = _share_above(pre_violation, candidates) - _share_above(safe, candidates)
         best = np.flatnonzero(j >= j.max() - 1e-12)[-1]
         threshold = float(candidates[best])
         description = "Youden: argmax_T P(pre-violation > T) - P(safe > T)"
     else:
         threshold = float(np.quantile(pre_violation, quantile))
         description = f"{quantile:g} quantile of the pre-violation values"
-    caught = float(above(pre_violation, threshold))
-    false_alarms = float(above(safe, threshold)) if safe.size else float("nan")
+    caught = float(_share_above(pre_violation, threshold))
+    false_alarms = float(_share_above(safe, threshold))
     return {
         "threshold": threshold,
         "rule": f"{description} (last {PRE_VIOLATION_STEPS} steps before each violation)",
@@ -313,8 +321,8 @@ def unblocked_threshold(sweep: dict, threshold: float) -> tuple[float, str | Non
     success = np.asarray(sweep["success"][0], float)  # AAA 0 %
     violations = np.asarray(sweep["violations"], int).sum(0)  # AAA 0 % + 100 %
     at = thresholds.index(threshold)
-    unblocked = success >= 0.5 * success.max()
-    if unblocked[at] or success.max() == 0:
+    unblocked = ~shield_blocks(success, success.max())
+    if unblocked[at]:
         return threshold, None
     good = unblocked & (violations <= violations[at]) & (np.arange(len(thresholds)) > at)
     if not good.any():
@@ -332,10 +340,9 @@ def unblocked_threshold(sweep: dict, threshold: float) -> tuple[float, str | Non
 
 
 def run_sensitivity(run_dir, seed: int = 0, sweep_points: int = SWEEP_POINTS, episodes: int = SWEEP_EPISODES, log=print,
-                    mesh=None, unblock: bool = True) -> dict:
+                    mesh=None) -> dict:
     """Violations and return of the shielded π_task against T_shield (needs safety/ and threshold.json);
-    adds the values at the chosen T_shield to threshold.json and returns it. unblock: move T_shield
-    by `unblocked_threshold` when the shield blocks π_task at the histogram rule's value."""
+    moves T_shield by `unblocked_threshold`, adds the values at it to threshold.json and returns it."""
     if not distributed.is_primary():
         log = lambda _line: None
     from tasrl_jax.policy import load_policy
@@ -352,12 +359,12 @@ def run_sensitivity(run_dir, seed: int = 0, sweep_points: int = SWEEP_POINTS, ep
     sweep = sensitivity(env, env.default_params(), task, adversary, safety,
                         jax.random.fold_in(jax.random.PRNGKey(seed), 1), grid, episodes, mesh=mesh)
     write_json_atomic(run_dir / "threshold_sensitivity.json", sweep)
-    result["threshold"], result["moved"] = unblocked_threshold(sweep, base) if unblock else (base, None)
+    result["threshold"], result["moved"] = unblocked_threshold(sweep, base)
     values = run_dir / "threshold_values.npz"
     if values.exists():  # the two shares at the T_shield in use (they change when it moved)
         with np.load(values) as data:
-            result["pre_violation_caught"] = float(np.mean(data["pre_violation"] > result["threshold"]))
-            result["safe_above_threshold"] = float(np.mean(data["safe"] > result["threshold"]))
+            for key, name in (("pre_violation_caught", "pre_violation"), ("safe_above_threshold", "safe")):
+                result[key] = float(_share_above(np.sort(np.asarray(data[name], np.float64)), result["threshold"]))
     if result["moved"]:
         log(f"[{env.name}/threshold] T_shield {result['threshold']:.4f}: {result['moved']}; now "
             f"{result['safe_above_threshold']:.1%} of safe steps and {result['pre_violation_caught']:.1%} of "
