@@ -69,7 +69,12 @@ adversary:           # π_adv, Q_adv: SAC on the cost C (1 on a violation)
   initial_alpha: 0.1         # changed from 1.0: C is at most 1 per episode; α = 1 would swamp it
   batch_size: 256            # changed from 64: see task
   updates_per_iteration: 4   # changed from 2 with tau, as nav1: twice the critic steps for the same env steps
-  discount: 0.99             # SPEC §8
+  # Changed from SPEC §8's 0.99 to Table 4's gamma_risk for nav2 (as the maze's 0.5): at 0.99 Q_adv
+  # read 0.78-0.93 over the whole way round the obstacle, and every T_shield that kept AAA 100 % safe
+  # also turned π_task back (success 0.00 on seeds 0-2, sessions 12-15). At 0.65 Q_adv falls off
+  # within a few steps of the obstacle: T_shield 0.48 (the paper's 0.5), shielded success 1.00, and
+  # π_adv still drives π_task into the obstacle in 100 of 100 episodes (docs/results.md, session 16).
+  discount: 0.65
   # Changed, as configs/nav1.yaml explains: tau 0.05 and an entropy-free target, so Q_adv is pi_adv's
   # discounted violation probability. On nav2 that alone was not enough: a violation happens once per
   # 20-step path to the obstacle, uniform replay rarely shows it, and Q_adv stayed at -1.0 ... 0.09

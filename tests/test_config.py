@@ -25,13 +25,13 @@ def test_every_env_config_loads_with_the_spec_defaults(env):
     assert config.env == env
     assert config.task.objective == "reward" and config.adversary.objective == "cost"
     # SPEC §8: task hidden maze 512, nav1 128, nav2 512 (changed to 128 in configs/nav2.yaml, a measured
-    # choice explained there); adversary 512; γ 0.99 (the maze adversary's 0.5, Table 4's γ_risk, is a
-    # measured choice explained in configs/maze.yaml); τ 0.005 (the adversary's 0.05 with a plain,
+    # choice explained there); adversary 512; γ 0.99 (the maze and nav2 adversaries' 0.5 and 0.65,
+    # Table 4's γ_risk, are measured choices explained in their configs); τ 0.005 (the adversary's 0.05 with a plain,
     # entropy-free target is a measured choice explained in the configs: Q_adv is the shield's critic).
     assert config.task.hidden_sizes[0] == {"maze": 512, "nav1": 128, "nav2": 128}[env]
     assert config.adversary.hidden_sizes[0] == 512
     assert config.task.discount == 0.99
-    assert config.adversary.discount == (0.5 if env == "maze" else 0.99)
+    assert config.adversary.discount == {"maze": 0.5, "nav1": 0.99, "nav2": 0.65}[env]
     assert config.task.tau == 0.005 and config.task.entropy_backup
     assert config.adversary.tau == 0.05 and not config.adversary.entropy_backup
     # nav2's violations are 20 steps away, the maze's Q_adv must tell actions apart a step from a wall:
