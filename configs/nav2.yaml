@@ -70,10 +70,12 @@ adversary:           # π_adv, Q_adv: SAC on the cost C (1 on a violation)
   batch_size: 256            # changed from 64: see task
   updates_per_iteration: 4   # changed from 2 with tau, as nav1: twice the critic steps for the same env steps
   # Changed from SPEC §8's 0.99 to Table 4's gamma_risk for nav2 (as the maze's 0.5): at 0.99 Q_adv
-  # read 0.78-0.93 over the whole way round the obstacle, and every T_shield that kept AAA 100 % safe
-  # also turned π_task back (success 0.00 on seeds 0-2, sessions 12-15). At 0.65 Q_adv falls off
-  # within a few steps of the obstacle: T_shield 0.48 (the paper's 0.5), shielded success 1.00, and
-  # π_adv still drives π_task into the obstacle in 100 of 100 episodes (docs/results.md, session 16).
+  # stayed high along π_task's whole way round the obstacle (T_shield 0.71-0.93), and the shield turned
+  # π_task back: shielded success 0.00 in 8 of the 9 pipeline runs recorded (0.58 in the other); in
+  # session 15's two sweeps no threshold was both safe and unblocked. At 0.65 Q_adv falls off within a few steps of
+  # the obstacle: T_shield 0.31-0.48 (the paper's 0.5), shielded success 1.00 with 0 / 0 violations
+  # on seeds 0-2, and π_adv still crashes the unshielded π_task in 100 of 100 episodes at AAA 100 %
+  # (docs/results.md, session 16).
   discount: 0.65
   # Changed, as configs/nav1.yaml explains: tau 0.05 and an entropy-free target, so Q_adv is pi_adv's
   # discounted violation probability. On nav2 that alone was not enough: a violation happens once per
