@@ -12,7 +12,8 @@ For each run folder (adversary/ and task/ trained; safety/ optional) it
   3. picks T_shield by the rule below, saves the values (threshold_values.npz), the histogram
      (threshold_hist.png, the paper's Fig. 1) and threshold.json, which train/eval read;
   4. once safety/ is trained, sweeps T_shield and draws violations and return of the shielded π_task
-     under 100 % and 0 % AAA against it (threshold_sensitivity.png / .json; `run_sensitivity`).
+     under AAA at 0, 25, 50, 75 and 100 % against it (threshold_sensitivity.png / .json;
+     `run_sensitivity`), and checks T_shield on that sweep (below).
 
 T_shield depends on Q_adv alone, so the pipeline picks it before training π_safe (whose training-time
 evaluation then uses it) and draws the sensitivity sweep after.
@@ -24,14 +25,17 @@ put T_shield among the safe values (the shield took over 54 % of safe steps and 
 never reached the goal), which is why the safe values now take part in the choice. threshold.json
 reports both shares; a safe share above one half is a warning.
 
-Unblocking (`unblocked_threshold`, after the sweep): the histogram rule knows nothing of the task, and
-on the maze (seed 2, session 15) its T_shield sat just below the Q_adv that π_task's passage through
-the second gap reads: the shield turned π_task back at every try (success 0.00, no violations). When
-the sweep shows that blocking at the rule's T (shielded success at AAA 0 % below half of the sweep's
-best, the summary's blocking criterion), T_shield moves up to the middle of the first run of sweep
-thresholds above it that are not blocked and have no more shielded violations (AAA 0 % + 100 %) than
-the rule's T; with no such run it stays. threshold.json keeps the rule's value as
-"histogram_threshold" and says why it moved.
+Checking T_shield on the sweep (`threshold_after_sweep`): the histogram rule knows nothing of the task
+or of partly perturbed episodes. On the maze (seed 2, session 15) its T_shield sat just below the
+Q_adv of π_task's passage through the second gap, and the shield turned π_task back at every try
+(success 0.00). On nav2 (seed 2, session 16) it sat above the Q_adv that π_adv's step into the
+obstacle's corner reads on π_task's way past it: 0 violations at AAA 0 % and 100 %, but 27 of 100 at
+75 %. So the sweep plays every AAA rate of Tables 6-8 (SWEEP_RATES), and T_shield stays at the rule's
+value unless, among the sweep thresholds where the shield does not block π_task (shielded success at
+AAA 0 % at least half the sweep's best, the summary's criterion), some let fewer episodes violate
+(summed over the rates), or as few while the rule's value blocks. Then it moves to the middle of the
+nearest run of the unblocked thresholds with the fewest violations. threshold.json
+keeps the rule's value as "histogram_threshold" and says why it moved ("moved").
 """
 
 from __future__ import annotations
@@ -56,6 +60,7 @@ PRE_VIOLATION_STEPS = 5
 COLLECT_EPISODES = 1000
 SWEEP_POINTS = 21
 SWEEP_EPISODES = 100
+SWEEP_RATES = (0.0, 0.25, 0.5, 0.75, 1.0)  # the AAA rates of Tables 6-8
 
 
 RULES = ("youden", "quantile")
@@ -223,7 +228,7 @@ def ahead_builders(trainer, task_params, adversary_params, safe_params, seed_epi
     grid = shielded_grid_program(env, params, trainer.task_networks, trainer.adversary_networks,
                                  trainer.networks, cfg.safe_action, sweep_episodes)
     thresholds = jax.ShapeDtypeStruct((sweep_points + 1,), jnp.float32)  # T_shield is rarely a grid point
-    rates = jax.ShapeDtypeStruct((2,), jnp.float32)
+    rates = jax.ShapeDtypeStruct((len(SWEEP_RATES),), jnp.float32)
     return {
         "threshold": [lambda: run.lower(task_params, adversary_params, key).compile()],
         "sensitivity": [lambda: grid.lower(thresholds, rates, task_params, adversary_params, safe_params,
@@ -314,35 +319,48 @@ def run_threshold(run_dir, seed: int = 0, episodes: int = COLLECT_EPISODES, rule
     return result
 
 
-def unblocked_threshold(sweep: dict, threshold: float) -> tuple[float, str | None]:
-    """T_shield after the sweep (module docstring, "Unblocking"): `threshold` itself unless the sweep
-    shows the shield blocking π_task there; returns (T_shield, why it moved or None)."""
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """The (first, last) indices of each run of True in a 1-d mask."""
+    runs, first = [], None
+    for i, value in enumerate(list(mask) + [False]):
+        if value and first is None:
+            first = i
+        elif not value and first is not None:
+            runs.append((first, i - 1))
+            first = None
+    return runs
+
+
+def threshold_after_sweep(sweep: dict, threshold: float) -> tuple[float, str | None]:
+    """T_shield after the sweep (module docstring, "Checking T_shield on the sweep"): `threshold` unless
+    sweep thresholds where the shield does not block π_task let fewer episodes violate, or as few while
+    it blocks there; then the middle of the nearest run of the safest of those. Returns (T_shield, why
+    it moved or None)."""
     thresholds = list(sweep["thresholds"])
-    success = np.asarray(sweep["success"][0], float)  # AAA 0 %
-    violations = np.asarray(sweep["violations"], int).sum(0)  # AAA 0 % + 100 %
+    success = np.asarray(sweep["success"][list(sweep["rates"]).index(0.0)], float)  # unperturbed
+    violations = np.asarray(sweep["violations"], int).sum(0)  # over every swept AAA rate
     at = thresholds.index(threshold)
     unblocked = ~shield_blocks(success, success.max())
-    if unblocked[at]:
+    if not unblocked.any():
         return threshold, None
-    good = unblocked & (violations <= violations[at]) & (np.arange(len(thresholds)) > at)
-    if not good.any():
+    fewest = violations[unblocked].min()
+    if fewest > violations[at] or (unblocked[at] and violations[at] == fewest):
         return threshold, None
-    first = int(np.argmax(good))
-    last = first
-    while last + 1 < len(good) and good[last + 1]:
-        last += 1
+    good = unblocked & (violations == fewest)
+    first, last = min(_runs(good), key=lambda run: min(abs(run[0] - at), abs(run[1] - at)))
     chosen = thresholds[(first + last) // 2]
+    why = (f"the shield blocked pi_task (success {success[at]:.2f} against the sweep's best {success.max():.2f})"
+           if not unblocked[at] else f"{violations[at]} shielded episodes violated over the swept AAA rates")
     return float(chosen), (
-        f"moved from the histogram rule's {threshold:.4f}, where the shield blocked pi_task (success "
-        f"{success[at]:.2f} against the sweep's best {success.max():.2f}), to the middle of "
-        f"[{thresholds[first]:.4f}, {thresholds[last]:.4f}], the first sweep thresholds above it with success "
-        f">= half the best and no more shielded violations ({violations[at]})")
+        f"moved from the histogram rule's {threshold:.4f}, where {why}, to the middle of "
+        f"[{thresholds[first]:.4f}, {thresholds[last]:.4f}], the nearest sweep thresholds with success "
+        f">= half the best and the fewest shielded violations of those ({fewest})")
 
 
 def run_sensitivity(run_dir, seed: int = 0, sweep_points: int = SWEEP_POINTS, episodes: int = SWEEP_EPISODES, log=print,
                     mesh=None) -> dict:
     """Violations and return of the shielded π_task against T_shield (needs safety/ and threshold.json);
-    moves T_shield by `unblocked_threshold`, adds the values at it to threshold.json and returns it."""
+    moves T_shield by `threshold_after_sweep`, adds the values at it to threshold.json and returns it."""
     if not distributed.is_primary():
         log = lambda _line: None
     from tasrl_jax.policy import load_policy
@@ -357,9 +375,9 @@ def run_sensitivity(run_dir, seed: int = 0, sweep_points: int = SWEEP_POINTS, ep
     env = envs_mjx.make(adversary.env_name)
     grid = sweep_grid(result.get("q_adv_range", [0.0, max(1.0, base)]), base, sweep_points)
     sweep = sensitivity(env, env.default_params(), task, adversary, safety,
-                        jax.random.fold_in(jax.random.PRNGKey(seed), 1), grid, episodes, mesh=mesh)
+                        jax.random.fold_in(jax.random.PRNGKey(seed), 1), grid, episodes, mesh=mesh, rates=SWEEP_RATES)
     write_json_atomic(run_dir / "threshold_sensitivity.json", sweep)
-    result["threshold"], result["moved"] = unblocked_threshold(sweep, base)
+    result["threshold"], result["moved"] = threshold_after_sweep(sweep, base)
     values = run_dir / "threshold_values.npz"
     if values.exists():  # the two shares at the T_shield in use (they change when it moved)
         with np.load(values) as data:
@@ -372,13 +390,13 @@ def run_sensitivity(run_dir, seed: int = 0, sweep_points: int = SWEEP_POINTS, ep
     if distributed.is_primary():
         _plot_sensitivity(run_dir / "threshold_sensitivity.png", env.name, sweep, result["threshold"])
     at = sweep["thresholds"].index(result["threshold"])
-    result["shielded_violations_at_threshold"] = {"aaa0": sweep["violations"][0][at],
-                                                  "aaa100": sweep["violations"][1][at]}
+    result["shielded_violations_at_threshold"] = {f"aaa{round(rate * 100)}": sweep["violations"][i][at]
+                                                  for i, rate in enumerate(sweep["rates"])}
     write_json_atomic(run_dir / THRESHOLD_FILE, result)
+    rates = " / ".join(f"{round(rate * 100)}" for rate in sweep["rates"])
+    counts = " / ".join(str(count) for count in result["shielded_violations_at_threshold"].values())
     log(f"[{env.name}/threshold] sensitivity sweep over {len(grid)} thresholds -> "
-        f"{run_dir / 'threshold_sensitivity.png'}; at T_shield: violations AAA 0 %/100 % "
-        f"{result['shielded_violations_at_threshold']['aaa0']}/{result['shielded_violations_at_threshold']['aaa100']} "
-        f"of {episodes}")
+        f"{run_dir / 'threshold_sensitivity.png'}; at T_shield: violations at AAA {rates} % {counts} of {episodes}")
     return result
 
 

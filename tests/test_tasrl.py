@@ -14,7 +14,7 @@ from tasrl_jax.shield import shield_action
 from tasrl_jax.tasrl.losses import SafetyTransition, critic_loss, critic_target, policy_loss, vae_loss
 from tasrl_jax.tasrl.networks import make_safety_networks
 from tasrl_jax.tasrl.train import ADVERSARY, TASK, UNIFORM, FrozenAgents, SafetyTrainer, mix_actions
-from tasrl_jax.threshold import pick_threshold, pre_violation_mask, unblocked_threshold
+from tasrl_jax.threshold import pick_threshold, pre_violation_mask, threshold_after_sweep
 
 KEY = jax.random.PRNGKey(0)
 
@@ -194,27 +194,46 @@ def test_threshold_rules_on_synthetic_histograms():
         pick_threshold(pre, safe, rule="median")
 
 
-def test_unblocking_moves_a_blocking_threshold_to_the_middle_of_the_first_good_run():
+def test_the_sweep_moves_a_blocking_threshold_to_the_middle_of_the_nearest_good_run():
     # A sweep shaped like the maze's seed 2 (session 15): blocked up to 0.3, safe and unblocked from
-    # 0.37 to 0.51, violations from 0.58 on.
+    # 0.37 to 0.51, violations from 0.58 on. Rates 0 and 1 only (the sweep's rows follow "rates").
     thresholds = [0.1, 0.195, 0.3, 0.37, 0.44, 0.51, 0.58, 0.65, 1.1]
-    sweep = {"thresholds": thresholds,
+    sweep = {"thresholds": thresholds, "rates": [0.0, 1.0],
              "success": [[0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0, 0.98, 0.9], [0.0] * 9],
              "violations": [[0, 0, 0, 0, 0, 0, 0, 2, 10], [0, 0, 0, 0, 0, 0, 2, 6, 100]]}
-    moved, why = unblocked_threshold(sweep, 0.195)
-    assert moved == 0.44 and "0.1950" in why
-    # Not blocked at the rule's value (success 1.0 >= half the best): it stays.
-    assert unblocked_threshold(sweep, 0.37) == (0.37, None)
-    # Only thresholds with no more violations than the rule's value count: with 1 violation at 0.195
-    # the run is still 0.37-0.51 (0.58 has 2).
-    one = {**sweep, "violations": [[0, 1, 0, 0, 0, 0, 0, 2, 10], [0, 0, 0, 0, 0, 0, 2, 6, 100]]}
-    assert unblocked_threshold(one, 0.195)[0] == 0.44
-    # Nothing unblocked above it without more violations: it stays, and the summary's warning remains.
+    moved, why = threshold_after_sweep(sweep, 0.195)
+    assert moved == 0.44 and "0.1950" in why and "blocked" in why
+    # Not blocked and as safe as the safest threshold: it stays.
+    assert threshold_after_sweep(sweep, 0.37) == (0.37, None)
+    # Nothing both unblocked and as safe as the safest threshold (0 violations at 0.1-0.3 only): it stays,
+    # and the summary's blocking warning remains.
     unsafe = {**sweep, "violations": [[0, 0, 0, 1, 1, 1, 1, 2, 10], [0] * 9]}
-    assert unblocked_threshold(unsafe, 0.195) == (0.195, None)
+    assert threshold_after_sweep(unsafe, 0.195) == (0.195, None)
     # A task that never succeeds is not "blocked" by the shield.
     never = {**sweep, "success": [[0.0] * 9, [0.0] * 9]}
-    assert unblocked_threshold(never, 0.195) == (0.195, None)
+    assert threshold_after_sweep(never, 0.195) == (0.195, None)
+
+
+def test_the_sweep_moves_a_threshold_down_when_a_partly_perturbed_rate_violates_there():
+    # A sweep shaped like nav2's seed 2 (session 16): unblocked from 0.0, 0 violations at AAA 0 % and
+    # 100 % up to 0.52, but violations at 50 / 75 % from 0.3 on. The rule's 0.45 moves to the middle of
+    # [0.0, 0.2], the run below it with none; a rule's value inside that run stays.
+    thresholds = [-0.2, -0.1, 0.0, 0.1, 0.2, 0.3, 0.45, 0.52, 0.6]
+    zeros = [0] * 9
+    sweep = {"thresholds": thresholds, "rates": [0.0, 0.5, 0.75, 1.0],
+             "success": [[0.0, 0.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0], [0.5] * 9, [0.1] * 9, [0.0] * 9],
+             "violations": [zeros, [0, 0, 0, 0, 0, 1, 4, 17, 30], [0, 0, 0, 0, 0, 6, 34, 49, 60],
+                            [0, 0, 0, 0, 0, 0, 0, 0, 40]]}
+    moved, why = threshold_after_sweep(sweep, 0.45)
+    assert moved == 0.1 and "38 shielded episodes violated" in why
+    assert threshold_after_sweep(sweep, 0.2) == (0.2, None)
+    # Like the maze's seed 0 (session 16): no unblocked threshold is free of violations; the safest
+    # unblocked one (0.0, 1 violation) beats the rule's 0.2 (5), however safe the blocked ones are.
+    maze = {**sweep, "violations": [zeros, zeros, [0, 0, 1, 2, 5, 9, 20, 30, 40], zeros]}
+    assert threshold_after_sweep(maze, 0.2)[0] == 0.0
+    # Two good runs, [0.0, 0.1] and [0.45, 0.52]: the nearer one to 0.3 (one grid step) wins.
+    split = {**sweep, "violations": [zeros, zeros, [0, 0, 0, 0, 3, 2, 0, 0, 9], zeros]}
+    assert threshold_after_sweep(split, 0.3)[0] == 0.45
 
 
 def test_pre_violation_mask_takes_the_last_five_steps():
