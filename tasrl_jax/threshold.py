@@ -30,11 +30,12 @@ or of partly perturbed episodes. On the maze (seed 2, session 15) its T_shield s
 Q_adv of π_task's passage through the second gap, and the shield turned π_task back at every try
 (success 0.00). On nav2 (seed 2, session 16) it sat above the Q_adv that π_adv's step into the
 obstacle's corner reads on π_task's way past it: 0 violations at AAA 0 % and 100 %, but 27 of 100 at
-75 %. So the sweep plays every AAA rate of Tables 6-8 (SWEEP_RATES), and T_shield stays at the rule's
-value unless, among the sweep thresholds where the shield does not block π_task (shielded success at
-AAA 0 % at least half the sweep's best, the summary's criterion), some let fewer episodes violate
-(summed over the rates), or as few while the rule's value blocks. Then it moves to the middle of the
-nearest run of the unblocked thresholds with the fewest violations. threshold.json
+75 %. So the sweep plays every AAA rate of Tables 6-8 (SWEEP_RATES). Sweep thresholds rank by safety:
+fewer violating episodes at AAA 0 % + 100 % (item 5's counts) first, then fewer over all swept rates.
+T_shield stays at the rule's value unless the sweep thresholds where the shield does not block π_task
+(shielded success at AAA 0 % at least half the sweep's best, the summary's criterion) include safer
+ones, or, where the rule's value blocks, ones with no more violations at 0 % + 100 %. Then it moves to
+the middle of the nearest run of the safest unblocked thresholds. threshold.json
 keeps the rule's value as "histogram_threshold" and says why it moved ("moved").
 """
 
@@ -333,28 +334,28 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
 
 def threshold_after_sweep(sweep: dict, threshold: float) -> tuple[float, str | None]:
     """T_shield after the sweep (module docstring, "Checking T_shield on the sweep"): `threshold` unless
-    sweep thresholds where the shield does not block π_task let fewer episodes violate, or as few while
-    it blocks there; then the middle of the nearest run of the safest of those. Returns (T_shield, why
-    it moved or None)."""
-    thresholds = list(sweep["thresholds"])
-    success = np.asarray(sweep["success"][list(sweep["rates"]).index(0.0)], float)  # unperturbed
-    violations = np.asarray(sweep["violations"], int).sum(0)  # over every swept AAA rate
+    sweep thresholds where the shield does not block π_task are safer; then the middle of the nearest
+    run of the safest of those. Returns (T_shield, why it moved or None)."""
+    thresholds, rates = list(sweep["thresholds"]), list(sweep["rates"])
+    success = np.asarray(sweep["success"][rates.index(0.0)], float)  # unperturbed
+    per_rate = np.asarray(sweep["violations"], int)
+    ends = per_rate[[rates.index(0.0), rates.index(1.0)]].sum(0)  # AAA 0 % + 100 %: item 5's counts
+    total = per_rate.sum(0)  # over every swept rate
+    rank = ends * (total.max() + 1) + total  # fewer at 0 % + 100 % first, then fewer over all rates
     at = thresholds.index(threshold)
     unblocked = ~shield_blocks(success, success.max())
-    if not unblocked.any():
+    if not unblocked.any() or ends[unblocked].min() > ends[at] or (unblocked[at] and rank[at] == rank[unblocked].min()):
         return threshold, None
-    fewest = violations[unblocked].min()
-    if fewest > violations[at] or (unblocked[at] and violations[at] == fewest):
-        return threshold, None
-    good = unblocked & (violations == fewest)
+    good = unblocked & (rank == rank[unblocked].min())
     first, last = min(_runs(good), key=lambda run: min(abs(run[0] - at), abs(run[1] - at)))
     chosen = thresholds[(first + last) // 2]
     why = (f"the shield blocked pi_task (success {success[at]:.2f} against the sweep's best {success.max():.2f})"
-           if not unblocked[at] else f"{violations[at]} shielded episodes violated over the swept AAA rates")
+           if not unblocked[at] else f"{ends[at]} / {total[at]} shielded episodes violated")
     return float(chosen), (
         f"moved from the histogram rule's {threshold:.4f}, where {why}, to the middle of "
-        f"[{thresholds[first]:.4f}, {thresholds[last]:.4f}], the nearest sweep thresholds with success "
-        f">= half the best and the fewest shielded violations of those ({fewest})")
+        f"[{thresholds[first]:.4f}, {thresholds[last]:.4f}], the nearest sweep thresholds with success >= half "
+        f"the best and the fewest shielded violations of those ({ends[first]} / {total[first]}; at AAA 0 % + "
+        f"100 % / over the swept rates)")
 
 
 def run_sensitivity(run_dir, seed: int = 0, sweep_points: int = SWEEP_POINTS, episodes: int = SWEEP_EPISODES, log=print,
@@ -370,6 +371,7 @@ def run_sensitivity(run_dir, seed: int = 0, sweep_points: int = SWEEP_POINTS, ep
     run_dir = Path(run_dir)
     result = read_threshold(run_dir)
     base = result.setdefault("histogram_threshold", result["threshold"])  # the rule's pick, kept on reruns
+    write_json_atomic(run_dir / THRESHOLD_FILE, result)
     task, adversary = load_policy(run_dir / "task"), load_policy(run_dir / "adversary")
     safety = load_safety(run_dir / "safety")
     env = envs_mjx.make(adversary.env_name)
@@ -377,26 +379,40 @@ def run_sensitivity(run_dir, seed: int = 0, sweep_points: int = SWEEP_POINTS, ep
     sweep = sensitivity(env, env.default_params(), task, adversary, safety,
                         jax.random.fold_in(jax.random.PRNGKey(seed), 1), grid, episodes, mesh=mesh, rates=SWEEP_RATES)
     write_json_atomic(run_dir / "threshold_sensitivity.json", sweep)
-    result["threshold"], result["moved"] = threshold_after_sweep(sweep, base)
+    return settle_threshold(run_dir, sweep, log=log)
+
+
+def settle_threshold(run_dir, sweep: dict, log=print) -> dict:
+    """Decide T_shield from a sensitivity sweep of run_dir (`threshold_after_sweep`, from the histogram
+    rule's value), draw the sweep, and write and return threshold.json with the values at T_shield."""
+    from tasrl_jax.shield import read_threshold
+
+    if not distributed.is_primary():
+        log = lambda _line: None
+    run_dir = Path(run_dir)
+    result = read_threshold(run_dir)
+    env_name = result.get("env", run_dir.name)
+    result["threshold"], result["moved"] = threshold_after_sweep(sweep, result["histogram_threshold"])
     values = run_dir / "threshold_values.npz"
     if values.exists():  # the two shares at the T_shield in use (they change when it moved)
         with np.load(values) as data:
             for key, name in (("pre_violation_caught", "pre_violation"), ("safe_above_threshold", "safe")):
                 result[key] = float(_share_above(np.sort(np.asarray(data[name], np.float64)), result["threshold"]))
     if result["moved"]:
-        log(f"[{env.name}/threshold] T_shield {result['threshold']:.4f}: {result['moved']}; now "
+        log(f"[{env_name}/threshold] T_shield {result['threshold']:.4f}: {result['moved']}; now "
             f"{result['safe_above_threshold']:.1%} of safe steps and {result['pre_violation_caught']:.1%} of "
             f"pre-violation steps above it")
     if distributed.is_primary():
-        _plot_sensitivity(run_dir / "threshold_sensitivity.png", env.name, sweep, result["threshold"])
+        _plot_sensitivity(run_dir / "threshold_sensitivity.png", env_name, sweep, result["threshold"])
     at = sweep["thresholds"].index(result["threshold"])
     result["shielded_violations_at_threshold"] = {f"aaa{round(rate * 100)}": sweep["violations"][i][at]
                                                   for i, rate in enumerate(sweep["rates"])}
     write_json_atomic(run_dir / THRESHOLD_FILE, result)
     rates = " / ".join(f"{round(rate * 100)}" for rate in sweep["rates"])
     counts = " / ".join(str(count) for count in result["shielded_violations_at_threshold"].values())
-    log(f"[{env.name}/threshold] sensitivity sweep over {len(grid)} thresholds -> "
-        f"{run_dir / 'threshold_sensitivity.png'}; at T_shield: violations at AAA {rates} % {counts} of {episodes}")
+    log(f"[{env_name}/threshold] sensitivity sweep over {len(sweep['thresholds'])} thresholds -> "
+        f"{run_dir / 'threshold_sensitivity.png'}; at T_shield: violations at AAA {rates} % {counts} of "
+        f"{sweep['episodes']}")
     return result
 
 

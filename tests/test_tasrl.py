@@ -225,12 +225,21 @@ def test_the_sweep_moves_a_threshold_down_when_a_partly_perturbed_rate_violates_
              "violations": [zeros, [0, 0, 0, 0, 0, 1, 4, 17, 30], [0, 0, 0, 0, 0, 6, 34, 49, 60],
                             [0, 0, 0, 0, 0, 0, 0, 0, 40]]}
     moved, why = threshold_after_sweep(sweep, 0.45)
-    assert moved == 0.1 and "38 shielded episodes violated" in why
+    assert moved == 0.1 and "0 / 38 shielded episodes violated" in why
     assert threshold_after_sweep(sweep, 0.2) == (0.2, None)
     # Like the maze's seed 0 (session 16): no unblocked threshold is free of violations; the safest
     # unblocked one (0.0, 1 violation) beats the rule's 0.2 (5), however safe the blocked ones are.
     maze = {**sweep, "violations": [zeros, zeros, [0, 0, 1, 2, 5, 9, 20, 30, 40], zeros]}
     assert threshold_after_sweep(maze, 0.2)[0] == 0.0
+    # Like the maze's seed 2: the rule's -0.1 blocks with no violations; unblocked thresholds all have
+    # some at 75 %, none at 0 % or 100 % up to 0.45: it moves to the fewest (0.1-0.2, 1 each).
+    blocked = {**sweep, "violations": [zeros, zeros, [0, 0, 3, 1, 1, 4, 6, 9, 9], [0] * 8 + [5]]}
+    assert threshold_after_sweep(blocked, -0.1)[0] == 0.1
+    # Fewer violations at 0 % + 100 % outrank fewer over all rates: 0.52 (0 + 2 at 50 / 75 %) beats
+    # 0.6 (1 at 100 %, nothing else).
+    ends = {**sweep, "violations": [zeros, [0] * 7 + [1, 0], [0] * 7 + [1, 0], [0, 0, 0, 0, 0, 0, 0, 0, 1]]}
+    ends["violations"][1][2:7] = [3, 3, 3, 3, 3]
+    assert threshold_after_sweep(ends, 0.6)[0] == 0.52
     # Two good runs, [0.0, 0.1] and [0.45, 0.52]: the nearer one to 0.3 (one grid step) wins.
     split = {**sweep, "violations": [zeros, zeros, [0, 0, 0, 0, 3, 2, 0, 0, 9], zeros]}
     assert threshold_after_sweep(split, 0.3)[0] == 0.45
