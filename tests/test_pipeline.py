@@ -23,11 +23,18 @@ def test_every_stage_leaves_its_files(run_dir):
         assert (run_dir / path).exists(), path
     threshold = json.loads((run_dir / "threshold.json").read_text())
     assert threshold["paper_threshold"] == 0.8 and np.isfinite(threshold["threshold"])
-    # The sweep only ever moves T_shield up from the histogram rule's value, and says why when it does.
+    # The sweep moves T_shield off the histogram rule's value only to one with no more violations at
+    # AAA 0 % + 100 % (in the sweep), and says why; the sweep plays Tables 6-8's five rates.
+    sweep = json.loads((run_dir / "threshold_sensitivity.json").read_text())
+    assert sweep["rates"] == [0.0, 0.25, 0.5, 0.75, 1.0]
+    assert set(threshold["shielded_violations_at_threshold"]) == {"aaa0", "aaa25", "aaa50", "aaa75", "aaa100"}
     if threshold["moved"] is None:
         assert threshold["threshold"] == threshold["histogram_threshold"]
     else:
-        assert threshold["threshold"] > threshold["histogram_threshold"] and "blocked" in threshold["moved"]
+        assert threshold["threshold"] != threshold["histogram_threshold"]
+        assert threshold["moved"].startswith(f"moved from the histogram rule's {threshold['histogram_threshold']:.4f}")
+        ends = lambda t: sum(sweep["violations"][i][sweep["thresholds"].index(t)] for i in (0, 4))
+        assert ends(threshold["threshold"]) <= ends(threshold["histogram_threshold"])
 
 
 def test_the_shield_beats_no_shield_under_full_aaa(run_dir):
