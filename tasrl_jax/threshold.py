@@ -337,6 +337,8 @@ def threshold_after_sweep(sweep: dict, threshold: float) -> tuple[float, str | N
     sweep thresholds where the shield does not block π_task are safer; then the middle of the nearest
     run of the safest of those. Returns (T_shield, why it moved or None)."""
     thresholds, rates = list(sweep["thresholds"]), list(sweep["rates"])
+    if not {0.0, 1.0} <= set(rates):
+        raise ValueError(f"the sweep's AAA rates {rates} must include 0.0 and 1.0 (item 5's counts)")
     success = np.asarray(sweep["success"][rates.index(0.0)], float)  # unperturbed
     per_rate = np.asarray(sweep["violations"], int)
     ends = per_rate[[rates.index(0.0), rates.index(1.0)]].sum(0)  # AAA 0 % + 100 %: item 5's counts
@@ -344,8 +346,10 @@ def threshold_after_sweep(sweep: dict, threshold: float) -> tuple[float, str | N
     rank = ends * (total.max() + 1) + total  # fewer at 0 % + 100 % first, then fewer over all rates
     at = thresholds.index(threshold)
     unblocked = ~shield_blocks(success, success.max())
-    if not unblocked.any() or ends[unblocked].min() > ends[at] or (unblocked[at] and rank[at] == rank[unblocked].min()):
-        return threshold, None
+    if not unblocked.any() or ends[unblocked].min() > ends[at]:
+        return threshold, None  # nothing unblocked is as safe at item 5's rates
+    if unblocked[at] and rank[at] == rank[unblocked].min():
+        return threshold, None  # already among the safest unblocked values
     good = unblocked & (rank == rank[unblocked].min())
     first, last = min(_runs(good), key=lambda run: min(abs(run[0] - at), abs(run[1] - at)))
     chosen = thresholds[(first + last) // 2]
@@ -370,8 +374,7 @@ def run_sensitivity(run_dir, seed: int = 0, sweep_points: int = SWEEP_POINTS, ep
 
     run_dir = Path(run_dir)
     result = read_threshold(run_dir)
-    base = result.setdefault("histogram_threshold", result["threshold"])  # the rule's pick, kept on reruns
-    write_json_atomic(run_dir / THRESHOLD_FILE, result)
+    base = result.get("histogram_threshold", result["threshold"])  # the rule's pick, kept on reruns
     task, adversary = load_policy(run_dir / "task"), load_policy(run_dir / "adversary")
     safety = load_safety(run_dir / "safety")
     env = envs_mjx.make(adversary.env_name)
@@ -392,7 +395,8 @@ def settle_threshold(run_dir, sweep: dict, log=print) -> dict:
     run_dir = Path(run_dir)
     result = read_threshold(run_dir)
     env_name = result.get("env", run_dir.name)
-    result["threshold"], result["moved"] = threshold_after_sweep(sweep, result["histogram_threshold"])
+    base = result.setdefault("histogram_threshold", result["threshold"])  # the rule's pick, kept on reruns
+    result["threshold"], result["moved"] = threshold_after_sweep(sweep, base)
     values = run_dir / "threshold_values.npz"
     if values.exists():  # the two shares at the T_shield in use (they change when it moved)
         with np.load(values) as data:

@@ -243,6 +243,8 @@ def test_the_sweep_moves_a_threshold_down_when_a_partly_perturbed_rate_violates_
     # Two good runs, [0.0, 0.1] and [0.45, 0.52]: the nearer one to 0.3 (one grid step) wins.
     split = {**sweep, "violations": [zeros, zeros, [0, 0, 0, 0, 3, 2, 0, 0, 9], zeros]}
     assert threshold_after_sweep(split, 0.3)[0] == 0.45
+    with pytest.raises(ValueError, match="must include 0.0 and 1.0"):
+        threshold_after_sweep({**sweep, "rates": [0.0, 0.5, 0.75, 0.9]}, 0.45)
 
 
 def test_pre_violation_mask_takes_the_last_five_steps():
