@@ -51,7 +51,7 @@ import numpy as np
 import envs_mjx
 from tasrl_jax import distributed
 from tasrl_jax.checkpoint import write_json_atomic
-from tasrl_jax.shield import THRESHOLD_FILE, agents_shielded_policy
+from tasrl_jax.shield import THRESHOLD_FILE, agents_shielded_policy, read_threshold
 from tasrl_jax.summary import shield_blocks
 
 PAPER_THRESHOLDS = {"maze": 0.90, "nav1": 0.80, "nav2": 0.50, "cargoal1": 18.9, "carbutton1": 4.2}
@@ -369,7 +369,6 @@ def run_sensitivity(run_dir, seed: int = 0, sweep_points: int = SWEEP_POINTS, ep
     if not distributed.is_primary():
         log = lambda _line: None
     from tasrl_jax.policy import load_policy
-    from tasrl_jax.shield import read_threshold
     from tasrl_jax.tasrl.train import load_safety
 
     run_dir = Path(run_dir)
@@ -388,8 +387,6 @@ def run_sensitivity(run_dir, seed: int = 0, sweep_points: int = SWEEP_POINTS, ep
 def settle_threshold(run_dir, sweep: dict, log=print) -> dict:
     """Decide T_shield from a sensitivity sweep of run_dir (`threshold_after_sweep`, from the histogram
     rule's value), draw the sweep, and write and return threshold.json with the values at T_shield."""
-    from tasrl_jax.shield import read_threshold
-
     if not distributed.is_primary():
         log = lambda _line: None
     run_dir = Path(run_dir)
