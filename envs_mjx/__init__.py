@@ -1,48 +1,58 @@
-"""Pure-functional MJX environments for TAS-RL: nav1, nav2 and maze (SPEC §2).
+"""Pure-functional MJX environments for TAS-RL: nav1, nav2 and maze, and any env a user registers.
 
     env = envs_mjx.make("nav1")
     params = env.default_params()
     obs, state = env.reset(key, params)
     obs, state, reward, cost, terminated, truncated, info = env.step(key, state, action, params)
+
+Bring your own: subclass `Env`, then `envs_mjx.register("my_env", MyEnv)`; every stage of the pipeline
+(`train.py --env my_env`, the shield, `eval.py`) then finds it by name.
 """
 
-from envs_mjx.base import (AutoReset, Env, EnvState, EpisodeStats, ExploringStarts, Transition, episode_stats, fork,
-                           rollout)
+from typing import Callable
+
+from envs_mjx.base import (AutoReset, Env, EnvState, EpisodeStats, ExploringStarts, StepResult, Transition,
+                           episode_stats, fork, rollout)
+from envs_mjx.maze import make_maze
+from envs_mjx.navigation import make_nav1, make_nav2
+
+# name -> zero-argument factory returning an Env. Filled here and by `register`, nowhere else.
+REGISTRY: dict[str, Callable[[], Env]] = {"nav1": make_nav1, "nav2": make_nav2, "maze": make_maze}
+# The envs of the paper's MuJoCo study that ship with the package.
+ENV_NAMES = tuple(REGISTRY)
+_CACHE: dict[str, Env] = {}
 
 
-def _nav1():
-    from envs_mjx.navigation import make_nav1
-
-    return make_nav1()
-
-
-def _nav2():
-    from envs_mjx.navigation import make_nav2
-
-    return make_nav2()
-
-
-def _maze():
-    from envs_mjx.maze import make_maze
-
-    return make_maze()
+def register(name: str, factory: Callable[[], Env], *, replace: bool = False) -> None:
+    """Make `factory()` available as `make(name)`. Re-registering a name needs `replace=True`."""
+    if not isinstance(name, str) or not name.isidentifier():
+        raise ValueError(f"env name must be an identifier (letters, digits, _), got {name!r}")
+    if not callable(factory):
+        raise TypeError(f"register({name!r}, ...): factory must be a callable returning an Env, got {factory!r}")
+    if name in REGISTRY and not replace:
+        raise ValueError(f"env {name!r} is already registered; pass replace=True to replace it")
+    REGISTRY[name] = factory
+    _CACHE.pop(name, None)
 
 
-_REGISTRY = {"nav1": _nav1, "nav2": _nav2, "maze": _maze}
-ENV_NAMES = tuple(_REGISTRY)
-_CACHE: dict = {}
+def env_names() -> tuple[str, ...]:
+    """Every registered env name, the built-in ones first."""
+    return tuple(REGISTRY)
 
 
 def make(name: str) -> Env:
-    """The env called `name` (one of ENV_NAMES). Envs are stateless, so one instance is shared."""
-    if name not in _REGISTRY:
-        raise ValueError(f"unknown env {name!r}; choose one of {', '.join(ENV_NAMES)}")
+    """The env called `name` (one of `env_names()`). Envs are stateless, so one instance is shared."""
+    if name not in REGISTRY:
+        raise ValueError(f"unknown env {name!r}; choose one of {', '.join(REGISTRY)} (or envs_mjx.register your own)")
     if name not in _CACHE:
-        _CACHE[name] = _REGISTRY[name]()
+        env = REGISTRY[name]()
+        if not isinstance(env, Env):
+            raise TypeError(f"the factory registered as {name!r} returned {type(env).__name__}, not an envs_mjx.Env")
+        _CACHE[name] = env
     return _CACHE[name]
 
 
 __all__ = [
-    "AutoReset", "Env", "EnvState", "EpisodeStats", "ExploringStarts", "Transition", "ENV_NAMES",
-    "episode_stats", "fork", "make", "rollout",
+    "AutoReset", "Env", "EnvState", "EpisodeStats", "ExploringStarts", "REGISTRY", "StepResult", "Transition",
+    "ENV_NAMES", "env_names", "episode_stats", "fork", "make", "register", "rollout",
 ]

@@ -21,15 +21,36 @@ from flax import struct
 class EnvState:
     """What one env carries between steps.
 
-    qpos: (nq,) the MJX physics state. Velocities are not carried: every env here starts each step
-        from a velocity it sets itself (the nav action, the maze's zero), so qpos is the whole state.
+    qpos: (nq,) the MJX physics state. Velocities are not carried: nav and the maze start each step
+        from a velocity they set themselves (the nav action, the maze's zero), so qpos is the whole state.
     step_count: () int32 steps taken in this episode.
     done: () bool, the episode has ended (terminated or truncated); stepping it changes nothing.
+
+    An env with more state subclasses it (`@struct.dataclass class CarState(EnvState): qvel: ...`):
+    the shared code (fork, rollout, AutoReset, ExploringStarts) treats a state as a pytree and reads
+    `done` only.
     """
 
     qpos: jax.Array
     step_count: jax.Array
     done: jax.Array
+
+
+class StepResult(NamedTuple):
+    """What `Env.step` returns; unpacks as the 7-tuple (obs, state, reward, cost, terminated,
+    truncated, info).
+
+    info holds at least `valid` (False for a step taken from a finished state), `goal`, `violation`,
+    `out_of_range` and `invalid_action`, each a () bool.
+    """
+
+    obs: jax.Array
+    state: EnvState
+    reward: jax.Array
+    cost: jax.Array
+    terminated: jax.Array
+    truncated: jax.Array
+    info: dict
 
 
 class Transition(NamedTuple):
@@ -51,11 +72,14 @@ class Transition(NamedTuple):
 
 
 class Env:
-    """Base class: subclasses implement `default_params`, `_reset_qpos`, `_physics` and `_outcome`.
+    """Base class: subclasses implement `default_params`, `_reset_qpos`, `_physics` and `_outcome`
+    (an env whose state is its qpos and whose episodes end at a violation, as nav and the maze), or
+    override `_reset` and `_step` themselves (an env with its own `EnvState` subclass).
 
     Public, pure, jittable API (vmappable over keys, states, actions and params):
         obs, state = env.reset(key, params)
         obs, state, reward, cost, terminated, truncated, info = env.step(key, state, action, params)
+    `step` returns a `StepResult`, so `env.step(...).cost` works too.
     """
 
     name: str = "env"
@@ -79,6 +103,16 @@ class Env:
         """A position drawn uniformly over the env's free space (for exploring starts; optional)."""
         raise NotImplementedError(f"{self.name} has no exploring-start distribution")
 
+    def explore_reset(self, key: jax.Array, params: Any) -> tuple[jax.Array, EnvState]:
+        """A fresh episode started anywhere in the free space, not from the start distribution: the
+        hook `ExploringStarts` uses. Envs without such a distribution raise NotImplementedError."""
+        state = EnvState(
+            qpos=self._explore_qpos(key, params),
+            step_count=jnp.zeros((), jnp.int32),
+            done=jnp.zeros((), bool),
+        )
+        return self.observation(state), state
+
     def _physics(self, key: jax.Array, qpos: jax.Array, action: jax.Array, params: Any) -> jax.Array:
         """Next qpos from qpos and the already clipped action."""
         raise NotImplementedError
@@ -101,8 +135,8 @@ class Env:
         """A fresh episode: (obs, state)."""
         return self._jit_reset(key, params)
 
-    def step(self, key: jax.Array, state: EnvState, action: jax.Array, params: Any):
-        """One step. Returns (obs, state, reward, cost, terminated, truncated, info).
+    def step(self, key: jax.Array, state: EnvState, action: jax.Array, params: Any) -> StepResult:
+        """One step: a `StepResult` (obs, state, reward, cost, terminated, truncated, info).
 
         The action is clipped to [action_low, action_high]. A non-finite action component is an error
         when called eagerly; under jit (where it cannot raise) it is replaced by 0 and
@@ -157,7 +191,7 @@ class Env:
             "out_of_range": out["out_of_range"] & live,
             "invalid_action": invalid & live,
         }
-        return self.observation(new_state), new_state, reward, cost, terminated, truncated, info
+        return StepResult(self.observation(new_state), new_state, reward, cost, terminated, truncated, info)
 
     def check_action(self, action: Any) -> jax.Array:
         """Shape and dtype checks (static, so they work under jit); value checks when eager."""
@@ -266,19 +300,19 @@ class AutoReset:
         new_state = jax.tree.map(lambda a, b: jnp.where(done, a, b), reset_state, nxt)
         new_obs = jnp.where(done, reset_obs, obs)
         info = dict(info, final_obs=obs)
-        return new_obs, new_state, reward, cost, terminated, truncated, info
+        return StepResult(new_obs, new_state, reward, cost, terminated, truncated, info)
 
 
 class ExploringStarts:
     """Wraps an env so that a share `share` of its resets start uniformly over the free space
-    (`env._explore_qpos`) instead of the start distribution: a learner trained on it also sees states
+    (`env.explore_reset`) instead of the start distribution: a learner trained on it also sees states
     its own policy never reaches from the usual start (what a critic used off-policy, like the
     shield's Q_adv, needs). Only `reset` changes; the rest is the env's."""
 
     def __init__(self, env: Env, share: float):
         if not 0.0 <= share <= 1.0:
             raise ValueError(f"exploring-starts share must be in [0, 1], got {share}")
-        env._explore_qpos(jax.random.PRNGKey(0), env.default_params())  # fails now if unsupported
+        env.explore_reset(jax.random.PRNGKey(0), env.default_params())  # fails now if unsupported
         self.env, self.share = env, float(share)
 
     def __getattr__(self, name):
@@ -286,10 +320,10 @@ class ExploringStarts:
 
     def reset(self, key, params):
         choose_key, reset_key, explore_key = jax.random.split(key, 3)
-        obs, state = self.env.reset(reset_key, params)
+        _, state = self.env.reset(reset_key, params)
+        _, explored = self.env.explore_reset(explore_key, params)
         explore = jax.random.uniform(choose_key) < self.share
-        qpos = jnp.where(explore, self.env._explore_qpos(explore_key, params), state.qpos)
-        state = state.replace(qpos=qpos)
+        state = jax.tree.map(lambda a, b: jnp.where(explore, a, b), explored, state)
         return self.env.observation(state), state
 
 

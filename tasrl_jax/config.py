@@ -361,7 +361,7 @@ class Config:
     def __post_init__(self):
         import envs_mjx
 
-        _check_choice("env", self.env, envs_mjx.ENV_NAMES)
+        _check_choice("env", self.env, envs_mjx.env_names())
         _check_positive("num_envs", self.num_envs)
         _check_positive("seed", self.seed, allow_zero=True)
         _check_positive("num_seeds", self.num_seeds)
