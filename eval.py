@@ -16,18 +16,22 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
-from tasrl_jax import compilation_cache
+import envs_mjx
+from tasrl_jax import compilation_cache, distributed
+from tasrl_jax.agents import load_agent
+from tasrl_jax.checkpoint import CheckpointError
+from tasrl_jax.config import SAFE_ACTIONS
+from tasrl_jax.perturb import MODES
+from tasrl_jax.reports import write_behaviour_pictures, write_results
+from tasrl_jax.runs import RunLayout, load_policy
+from tasrl_jax.sweeps import DEFAULT_FACTORS, DEFAULT_RATES, PLACES, SWEEPS, record_episodes, run_sweep
 
 
 def build_parser() -> argparse.ArgumentParser:
-    import envs_mjx
-    from tasrl_jax.config import SAFE_ACTIONS
-    from tasrl_jax.perturb import MODES
-    from tasrl_jax.sweeps import DEFAULT_FACTORS, DEFAULT_RATES, PLACES, SWEEPS
-
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--env", nargs="+", choices=envs_mjx.ENV_NAMES,
+    parser.add_argument("--env", nargs="+", choices=envs_mjx.env_names(),
                         help="env(s) to evaluate (default: nav1 nav2 for --sweep dynamics; required otherwise)")
     parser.add_argument("--sweep", choices=SWEEPS, help="which study to run")
     parser.add_argument("--runs", default="runs", help="folder holding <env>/<stage-or-algo>/ runs (default runs/)")
@@ -56,8 +60,6 @@ def build_parser() -> argparse.ArgumentParser:
                         help="also draw N episodes of π_task alone and shielded, unperturbed and perturbed")
     parser.add_argument("--render-mode", default="aaa", choices=MODES, help="perturbation in the pictures")
     parser.add_argument("--render-rate", type=float, default=0.5, help="its rate (default 0.5)")
-    from tasrl_jax import distributed
-
     distributed.add_device_arguments(parser)  # --devices N splits each grid point's episodes
     return parser
 
@@ -72,11 +74,6 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("give --env (one or more of nav1 nav2 maze)")
     if args.episodes < 1:
         parser.error(f"--episodes must be >= 1, got {args.episodes}")
-
-    from tasrl_jax import distributed
-    from tasrl_jax.checkpoint import CheckpointError
-    from tasrl_jax.reports import write_behaviour_pictures, write_results
-    from tasrl_jax.sweeps import run_sweep
 
     try:
         mesh = distributed.setup_devices(args)
@@ -106,20 +103,14 @@ def main(argv: list[str] | None = None) -> int:
 
 def _render_cases(env_name: str, args):
     """(env, cases, out) for the pictures: π_task alone and shielded, without and with perturbation."""
-    from pathlib import Path
-
-    import envs_mjx
-    from tasrl_jax.agents import load_agent
-    from tasrl_jax.policy import load_policy
-    from tasrl_jax.sweeps import record_episodes
-
     if not 0.0 <= args.render_rate <= 1.0:
         raise ValueError(f"--render-rate {args.render_rate} is outside [0, 1]")
     env = envs_mjx.make(env_name)
     env_dir = Path(args.runs) / env_name
-    adversary = load_policy(env_dir / "adversary") if (env_dir / "adversary").is_dir() else None
-    if adversary is None:
-        raise FileNotFoundError(f"no {env_dir / 'adversary'}: train the pipeline first")
+    layout = RunLayout(env_dir)
+    if not layout.adversary.is_dir():
+        raise FileNotFoundError(f"no {layout.adversary}: train the pipeline first")
+    adversary = load_policy(layout.adversary)
     cases = []
     for name, label in (("sac", "pi_task alone"), ("tasrl", "shielded pi_task")):
         agent = load_agent(env_dir, name, safe_action=args.safe_action)

@@ -1,103 +1,99 @@
 #!/usr/bin/env python
 """Train a TAS-RL learner: a thin command line (arguments -> config -> library call).
 
-    python train.py --env nav1 --stage task
+    python train.py --env nav1                            # the whole pipeline -> runs/nav1/
     python train.py --env nav2 --stage adversary --seeds 4 --set adversary.num_iterations=800
     python train.py --env maze --stage task --out runs/maze_try --resume
     python train.py --env nav1 --algo lr                  # a baseline -> runs/nav1/lr/
     python train.py --env nav1 --algo all --seeds 3       # SAC (task/) and every baseline, seeds vmapped
+    python train.py --config my_nav1.yaml --print-config  # the resolved config, then exit
 
-Each stage writes to DIR/<stage>/ (DIR = --out, default runs/<env>/): config.json, checkpoints/,
-metrics.csv, metrics.jsonl and eval.json. Configs come from configs/<env>.yaml; --set key=value
-overrides any key (dotted, repeatable), and --num-envs / --seeds / --seed are shorthands that win over
---set. Add a stage by adding an entry to STAGES: a function (config, out_dir, resume, mesh=None) -> result.
---devices N (default: all devices) splits the env/seed batch of every stage over N devices;
---coordinator HOST:PORT --num-processes P --process-id I runs one of P processes (README, "Several
-devices"; tasrl_jax/distributed.py).
-`--algo` (default tasrl: the stages above) trains a baseline of tasrl_jax.baselines instead, into
-DIR/<algo>/ ("sac" is the task stage, DIR/task/); `--algo all` trains each one not finished yet.
+Each stage writes to DIR/<stage>/ (DIR = --out, default runs/<env>/; tasrl_jax.runs names every file):
+config.json, checkpoints/, metrics.csv, metrics.jsonl and eval.json. Configs come from
+configs/<env>.yaml (or --config PATH; an env registered with envs_mjx.register and without a file there
+starts from the built-in defaults); --set key=value overrides any key (dotted, repeatable), and
+--num-envs / --seeds / --seed are shorthands that win over --set. --devices N (default: all devices)
+splits the env/seed batch of every stage over N devices; --coordinator HOST:PORT --num-processes P
+--process-id I runs one of P processes (README, "Several devices"; tasrl_jax/distributed.py).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
+import time
 from pathlib import Path
 
-from tasrl_jax import compilation_cache
+import jax
+import yaml
+
+import envs_mjx
+from tasrl_jax import ahead, compilation_cache, distributed, summary, threshold
+from tasrl_jax.baselines import run_baseline
+from tasrl_jax.checkpoint import CheckpointError, latest_step
+from tasrl_jax.config import BASELINE_ALGORITHMS, CONFIG_DIR, Config, ConfigError, config_to_dict, load_config
+from tasrl_jax.driver import NonFiniteError, ResumeError
+from tasrl_jax.runs import RunLayout, load_policy, read_threshold
+from tasrl_jax.sac import run_sac
+from tasrl_jax.sac.train import ahead_builders as sac_builders
+from tasrl_jax.tasrl.train import ahead_builders as safety_builders
+from tasrl_jax.tasrl.train import run_safety
+from tasrl_jax.tasrl.trainer import make_safety_trainer
 
 
-def _sac_config(config, stage: str):
+def _sac_config(config: Config, stage: str) -> Config:
     """The config a SAC stage trains with: its `candidates` seeds when that is more than num_seeds
     (train several, keep the best; config.py)."""
-    import dataclasses
-
     candidates = getattr(config, stage).candidates
     return dataclasses.replace(config, num_seeds=candidates) if candidates > config.num_seeds else config
 
 
 def _sac_stage(stage: str):
-    def run(config, out_dir: Path, resume: bool, mesh=None):
-        from tasrl_jax.sac import run_sac
-
-        return run_sac(_sac_config(config, stage), stage, out_dir / stage, resume=resume, mesh=mesh)
+    def run(config: Config, layout: RunLayout, resume: bool, mesh=None):
+        return run_sac(_sac_config(config, stage), stage, layout.stage(stage), resume=resume, mesh=mesh)
 
     return run
 
 
-def _safety_stage(config, out_dir: Path, resume: bool, mesh=None):
-    from tasrl_jax.tasrl.train import run_safety
-
-    return run_safety(config, out_dir / "safety", out_dir / "task", out_dir / "adversary", resume=resume, mesh=mesh)
+def _threshold_stage(config: Config, layout: RunLayout, resume: bool, mesh=None):
+    return threshold.run_threshold(layout.root, config.safety.beta, config.safety.eta, seed=config.seed, mesh=mesh)
 
 
-def _threshold_stage(config, out_dir: Path, resume: bool, mesh=None):
-    from tasrl_jax.threshold import run_threshold
+def _safety_stage(config: Config, layout: RunLayout, resume: bool, mesh=None):
+    """π_safe against the trained π_task and π_adv, evaluated (and best-kept) at the run's T_shield:
+    threshold.json's if the threshold stage ran, else safety.eval_threshold."""
+    if layout.threshold_file.exists():
+        t_shield, source = float(read_threshold(layout.root)["threshold"]), str(layout.threshold_file)
+    else:
+        t_shield, source = float(config.safety.eval_threshold), "config safety.eval_threshold"
+    task, adversary = load_policy(layout.task), load_policy(layout.adversary)
+    return run_safety(config, layout.safety, task, adversary, t_shield, source, resume=resume, mesh=mesh)
 
-    return run_threshold(out_dir, seed=config.seed, mesh=mesh)
 
-
-def _finished(out_dir: Path, stage: str) -> bool:
-    """A stage folder whose run completed (it writes eval.json / threshold.json last)."""
-    return (out_dir / ("threshold.json" if stage == "threshold" else f"{stage}/eval.json")).exists()
-
-
-def _ahead_plan(config, out_dir: Path):
+def _ahead_plan(config: Config, layout: RunLayout):
     """What the pipeline still has to compile, by stage (tasrl_jax.ahead builders, abstract inputs)."""
-    import jax
-
-    from tasrl_jax import summary, threshold
-    from tasrl_jax.sac.train import ahead_builders as sac_builders
-    from tasrl_jax.tasrl.train import ahead_builders as safety_builders
-    from tasrl_jax.tasrl.train import make_safety_trainer
-
     task, task_params = sac_builders(_sac_config(config, "task"), "task")
     adversary, adversary_params = sac_builders(_sac_config(config, "adversary"), "adversary")
     trainer = make_safety_trainer(config)
-    safe_params = jax.eval_shape(trainer.init, jax.random.PRNGKey(0)).state.params.policy
+    safe_params = jax.eval_shape(trainer.networks.init, jax.random.PRNGKey(0)).policy
     later = threshold.ahead_builders(trainer, task_params, adversary_params, safe_params)
     plan = {"task": task, "adversary": adversary, "threshold": later["threshold"],
             "safety": safety_builders(config, task_params, adversary_params),
             "sensitivity": later["sensitivity"],
             "summary": summary.ahead_builders(trainer, task_params, adversary_params, safe_params)}
-    done = {stage for stage in PIPELINE if _finished(out_dir, stage)}
-    if (out_dir / "threshold_sensitivity.json").exists():
+    done = {stage for stage in PIPELINE if layout.finished(stage)}
+    if layout.sensitivity_file.exists():
         done.add("sensitivity")
     return {stage: builders for stage, builders in plan.items() if stage not in done}
 
 
-def _all_stages(config, out_dir: Path, resume: bool, mesh=None, ahead_workers: int | None = None):
+def _all_stages(config: Config, layout: RunLayout, resume: bool, mesh=None, ahead_workers: int | None = None):
     """The whole pipeline; a finished stage's folder is reused, an interrupted one resumed. On one
     device the later stages' programs compile in background threads meanwhile (tasrl_jax.ahead)."""
-    import time
-
-    import jax
-
-    from tasrl_jax import ahead, distributed
-
     start = time.perf_counter()
     one_device = not distributed.is_sharded(mesh) and jax.process_count() == 1
-    pending = ahead.start(lambda: _ahead_plan(config, out_dir), ahead_workers if one_device else 0)
+    pending = ahead.start(lambda: _ahead_plan(config, layout), ahead_workers if one_device else 0)
 
     def wait(stage):
         for error in pending.wait(stage):
@@ -105,28 +101,23 @@ def _all_stages(config, out_dir: Path, resume: bool, mesh=None, ahead_workers: i
 
     try:
         for stage in PIPELINE:
-            if _finished(out_dir, stage):
-                print(f"[{config.env}/{stage}] reusing the finished stage in {out_dir}")
+            if layout.finished(stage):
+                print(f"[{config.env}/{stage}] reusing the finished stage in {layout.root}")
                 continue
-            from tasrl_jax.checkpoint import latest_step
-
-            partial = stage != "threshold" and latest_step(out_dir / stage) is not None
+            partial = stage != "threshold" and latest_step(layout.stage(stage)) is not None
             wait(stage)
-            STAGES[stage](config, out_dir, resume or partial, mesh=mesh)
+            STAGES[stage](config, layout, resume or partial, mesh=mesh)
             distributed.barrier(f"train.py {stage} done")  # the next stage reads what process 0 wrote
-        from tasrl_jax.threshold import run_sensitivity
-        from tasrl_jax.summary import pipeline_summary
-
-        if not (out_dir / "threshold_sensitivity.json").exists():
+        if not layout.sensitivity_file.exists():
             wait("sensitivity")
-            run_sensitivity(out_dir, seed=config.seed, mesh=mesh)
+            threshold.run_sensitivity(layout.root, seed=config.seed, mesh=mesh)
             distributed.barrier("train.py sensitivity done")
         wait("summary")
-        summary = pipeline_summary(out_dir, seed=config.seed, wall_time_s=time.perf_counter() - start)
+        closing = summary.pipeline_summary(layout.root, seed=config.seed, wall_time_s=time.perf_counter() - start)
     finally:
         pending.close()
     if distributed.is_primary():
-        print(summary)
+        print(closing)
 
 
 # T_shield needs only Q_adv, so it is picked before π_safe is trained (and used in its evaluation).
@@ -134,53 +125,51 @@ PIPELINE = ("task", "adversary", "threshold", "safety")
 STAGES = {
     "task": _sac_stage("task"),            # π_task: SAC on the env reward
     "adversary": _sac_stage("adversary"),  # π_adv, Q_adv: SAC on the cost C
-    "safety": _safety_stage,               # π_safe: Algorithm 1
     "threshold": _threshold_stage,         # T_shield from the Q_adv histogram
+    "safety": _safety_stage,               # π_safe: Algorithm 1
     "all": _all_stages,
 }
 DEFAULT_STAGE = "all"
 
 
 def _baseline(algo: str):
-    def run(config, out_dir: Path, resume: bool, mesh=None):
-        from tasrl_jax.baselines import run_baseline
-
-        return run_baseline(config, algo, out_dir / algo, resume=resume, mesh=mesh)
+    def run(config: Config, layout: RunLayout, resume: bool, mesh=None):
+        return run_baseline(config, algo, layout.stage(algo), resume=resume, mesh=mesh)
 
     return run
 
 
-def _all_algos(config, out_dir: Path, resume: bool, mesh=None):
+def _all_algos(config: Config, layout: RunLayout, resume: bool, mesh=None):
     """SAC and every baseline; a finished run folder is reused, an interrupted one resumed."""
-    from tasrl_jax.checkpoint import latest_step
-
-    for algo in ALGOS:
+    for algo, run in ALGOS.items():
         if algo == "all":
             continue
         folder = "task" if algo == "sac" else algo
-        if _finished(out_dir, folder):
-            print(f"[{config.env}/{algo}] reusing the finished run in {out_dir / folder}")
+        if layout.finished(folder):
+            print(f"[{config.env}/{algo}] reusing the finished run in {layout.stage(folder)}")
             continue
-        ALGOS[algo](config, out_dir, resume or latest_step(out_dir / folder) is not None, mesh=mesh)
+        run(config, layout, resume or latest_step(layout.stage(folder)) is not None, mesh=mesh)
 
 
-def _algo_names() -> tuple[str, ...]:
-    from tasrl_jax.config import BASELINE_ALGORITHMS
-
-    return ("sac",) + BASELINE_ALGORITHMS
-
-
-# --algo: "tasrl" runs --stage; the others are the paper's baselines (SPEC §4); "sac" is π_task alone.
-ALGOS = {"sac": _sac_stage("task"), **{algo: _baseline(algo) for algo in _algo_names()[1:]}, "all": _all_algos}
+# --algo: "tasrl" runs --stage; the others are the paper's baselines; "sac" is π_task alone (task/).
+ALGOS = {"sac": _sac_stage("task"), **{algo: _baseline(algo) for algo in BASELINE_ALGORITHMS}, "all": _all_algos}
 DEFAULT_ALGO = "tasrl"
 
 
 def build_parser() -> argparse.ArgumentParser:
-    import envs_mjx
-
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--env", required=True, choices=envs_mjx.ENV_NAMES)
-    parser.add_argument("--stage", default=DEFAULT_STAGE, choices=sorted(STAGES))
+    parser.add_argument("--env", choices=envs_mjx.env_names(),
+                        help="the env to train on (required unless --config names one); envs registered with "
+                             "envs_mjx.register before main() runs are choices too")
+    parser.add_argument("--config", default=None, metavar="PATH",
+                        help="a YAML config of your own instead of configs/<env>.yaml (same keys)")
+    parser.add_argument("--print-config", action="store_true", help="print the resolved config as YAML and exit")
+    parser.add_argument(
+        "--stage", default=DEFAULT_STAGE, choices=sorted(STAGES),
+        help=f"all (default): {' -> '.join(PIPELINE)}, then the threshold sensitivity sweep and the summary; a "
+             "finished stage is reused and an interrupted one resumed. One stage alone needs the earlier ones "
+             "trained into the same --out (threshold and safety read task/ and adversary/)",
+    )
     parser.add_argument(
         "--algo", default=DEFAULT_ALGO, choices=(DEFAULT_ALGO,) + tuple(ALGOS),
         help="tasrl (default): the TAS-RL stages of --stage; else a baseline trained into OUT/<algo>/ "
@@ -196,53 +185,58 @@ def build_parser() -> argparse.ArgumentParser:
         help="--stage all on one device: threads compiling the later stages' programs while earlier ones "
              "train (default: the cores less one, at most 8; 0: off; needs --compilation-cache)",
     )
-    parser.add_argument("--resume", action="store_true", help="continue from the stage folder's last checkpoint")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue a stage from its folder's last checkpoint (the config must match the "
+                             "saved one except num_iterations and the eval / checkpoint cadence)")
     parser.add_argument(
         "--set", action="append", default=[], metavar="KEY=VALUE",
         help="config override, dotted and repeatable: --set task.lr=1e-4 --set num_envs=512",
     )
-    from tasrl_jax.distributed import add_device_arguments
-
-    add_device_arguments(parser)
+    distributed.add_device_arguments(parser)
     return parser
+
+
+def resolve_config(args) -> Config:
+    """The config the arguments describe: the YAML (--config, else configs/<env>.yaml, else the built-in
+    defaults for a registered env without one), then --set, then the shorthands."""
+    overrides = list(args.set)
+    for flag, key in ((args.num_envs, "num_envs"), (args.seeds, "num_seeds"), (args.seed, "seed")):
+        if flag is not None:
+            overrides.append(f"{key}={flag}")
+    if args.config is None and args.env is not None and not (CONFIG_DIR / f"{args.env}.yaml").is_file():
+        return load_config(args.env, overrides, defaults=True)
+    return load_config(args.env, overrides, path=args.config)
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-
-    from tasrl_jax.checkpoint import CheckpointError
-    from tasrl_jax.config import ConfigError, load_config
-    from tasrl_jax.sac import NonFiniteError, ResumeError
-    from tasrl_jax.tasrl.train import NonFiniteError as SafetyNonFiniteError
-    from tasrl_jax import ahead
-    from tasrl_jax.distributed import DeviceError, setup_devices
+    if args.env is None and args.config is None:
+        parser.error("give --env (one of " + ", ".join(envs_mjx.env_names()) + ") or --config PATH")
 
     try:  # before any computation: jax.distributed.initialize must come first
-        mesh = setup_devices(args)
+        mesh = distributed.setup_devices(args)
         compilation_cache.enable_compilation_cache(args.compilation_cache)
         ahead.workers(args.compile_ahead)  # a negative count is refused here, before any training
-    except (DeviceError, ValueError) as error:
+    except (distributed.DeviceError, ValueError) as error:
         parser.error(str(error))
 
-    overrides = list(args.set)
-    for flag, key in ((args.num_envs, "num_envs"), (args.seeds, "num_seeds"), (args.seed, "seed")):
-        if flag is not None:
-            overrides.append(f"{key}={flag}")
     try:
-        config = load_config(args.env, overrides)
-    except ConfigError as error:
+        config = resolve_config(args)
+    except (ConfigError, FileNotFoundError) as error:
         parser.error(str(error))
-    out_dir = Path(args.out) if args.out else Path("runs") / args.env
+    if args.print_config:
+        print(yaml.safe_dump(config_to_dict(config), sort_keys=False), end="")
+        return 0
+    layout = RunLayout(args.out or Path("runs") / config.env)
     try:
         if args.algo == DEFAULT_ALGO and args.stage == "all":
-            _all_stages(config, out_dir, args.resume, mesh=mesh, ahead_workers=args.compile_ahead)
+            _all_stages(config, layout, args.resume, mesh=mesh, ahead_workers=args.compile_ahead)
         elif args.algo == DEFAULT_ALGO:
-            STAGES[args.stage](config, out_dir, args.resume, mesh=mesh)
+            STAGES[args.stage](config, layout, args.resume, mesh=mesh)
         else:
-            ALGOS[args.algo](config, out_dir, args.resume, mesh=mesh)
-    except (NonFiniteError, SafetyNonFiniteError, CheckpointError, FileExistsError, FileNotFoundError,
-            ResumeError, ValueError) as error:
+            ALGOS[args.algo](config, layout, args.resume, mesh=mesh)
+    except (NonFiniteError, CheckpointError, FileExistsError, FileNotFoundError, ResumeError, ValueError) as error:
         print(f"train.py: error: {error}", file=sys.stderr)
         return 1
     return 0

@@ -39,7 +39,7 @@ from tasrl_jax.evaluate import run_episodes
 from tasrl_jax.replay import replay_add_masked
 from tasrl_jax.sac.networks import SACParams
 from tasrl_jax.shield import agents_shielded_policy
-from tasrl_jax.tasrl.train import FrozenAgents, make_safety_trainer
+from tasrl_jax.tasrl.trainer import FrozenAgents, make_safety_trainer
 
 DYNAMICS_FACTORS = (0.5, 1.0, 1.5, 2.0, 3.0)  # drag and noise scale factors, as Table 5's sweep
 
@@ -66,10 +66,10 @@ def bench_devices(n: int, args) -> dict:
     trainer = make_safety_trainer(config, mesh=mesh)
     replicated = {"out_shardings": distributed.replicated_sharding(mesh)} if sharded else {}
     key = distributed.replicate(jax.random.PRNGKey(0), mesh)
-    runner = jax.jit(trainer.init, **replicated)(key)
     task = SACParams(*trainer.task_networks.init(jax.random.PRNGKey(1)))
     adversary = SACParams(*trainer.adversary_networks.init(jax.random.PRNGKey(2)))
     frozen = distributed.replicate(FrozenAgents(task, adversary), mesh)
+    runner = jax.jit(trainer.init, **replicated)(key, frozen)
 
     @jax.jit
     def rollout(runner, frozen):
@@ -80,8 +80,8 @@ def bench_devices(n: int, args) -> dict:
 
     rollout_s, rollout_first, (_, valid_steps) = timed(rollout, runner, frozen, repeats=args.repeats)
 
-    iteration = jax.jit(trainer.run, static_argnums=2, **replicated)
-    iteration_s, iteration_first, (_, metrics) = timed(iteration, runner, frozen, 1, repeats=args.repeats)
+    iteration = jax.jit(trainer.run, static_argnums=1, **replicated)
+    iteration_s, iteration_first, (_, metrics) = timed(iteration, runner, 1, repeats=args.repeats)
 
     env = trainer.env
     base = env.default_params()

@@ -29,7 +29,7 @@ import envs_mjx  # noqa: E402
 from tasrl_jax import sweeps  # noqa: E402
 from tasrl_jax.agents import load_agent  # noqa: E402
 from tasrl_jax.perturb import mode_index  # noqa: E402
-from tasrl_jax.policy import load_policy  # noqa: E402
+from tasrl_jax.runs import load_policy  # noqa: E402
 
 
 def device_name() -> str:

@@ -60,7 +60,8 @@ def vectorised_row(config, stage, num_envs, updates, args):
 
     import jax
 
-    from tasrl_jax.sac.train import make_trainer, seed_keys
+    from tasrl_jax.driver import seed_keys
+    from tasrl_jax.sac.trainer import make_trainer
 
     section = getattr(config, stage)
     section = dataclasses.replace(
@@ -102,7 +103,7 @@ def sequential_row(config, stage, args):
     import numpy as np
 
     import envs_mjx
-    from tasrl_jax.sac.train import make_trainer
+    from tasrl_jax.sac.trainer import make_trainer
 
     section = getattr(config, stage)
     env = envs_mjx.make(config.env)

@@ -26,7 +26,7 @@ import envs_mjx
 from tasrl_jax.config import load_config
 from tasrl_jax.replay import replay_add_masked
 from tasrl_jax.sac.networks import SACParams
-from tasrl_jax.tasrl.train import FrozenAgents, make_safety_trainer
+from tasrl_jax.tasrl.trainer import FrozenAgents, make_safety_trainer
 
 
 def timed(fn, *args, repeats=3):
@@ -105,21 +105,21 @@ def main() -> None:
     config = load_config(args.env, [f"num_envs={args.num_envs}"])
     trainer = make_safety_trainer(config)
     key = jax.random.PRNGKey(0)
-    runner = jax.jit(trainer.init)(key)
     if args.run:
         from pathlib import Path
 
-        from tasrl_jax.policy import load_policy
-        from tasrl_jax.tasrl.train import load_safety
+        from tasrl_jax.runs import load_policy, load_safety
 
         run = Path(args.run)
         frozen = FrozenAgents(load_policy(run / "task").params, load_policy(run / "adversary").params)
+        runner = jax.jit(trainer.init)(key, frozen)
         runner = runner.replace(state=runner.state.replace(
             params=runner.state.params.replace(policy=load_safety(run / "safety").params.policy)))
     else:
         task_p = trainer.task_networks.init(jax.random.PRNGKey(1))
         adv_p = trainer.adversary_networks.init(jax.random.PRNGKey(2))
         frozen = FrozenAgents(SACParams(*task_p), SACParams(*adv_p))
+        runner = jax.jit(trainer.init)(key, frozen)
     device = jax.devices()[0]
 
     states, *_ = jax.jit(trainer.behaviour)(frozen, key)

@@ -20,6 +20,8 @@ import matplotlib.patches as patches  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+import envs_mjx  # noqa: E402
+
 # What each env looks like: plot window, start region and goal radius in the plane.
 VIEWS = {
     "nav1": {"xlim": (-102, 12), "ylim": (-12, 12), "start_radius": 2.0},
@@ -86,10 +88,8 @@ def save_figure(fig, path: str) -> None:
 
 
 def main(argv=None) -> None:
-    import envs_mjx
-
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("env", choices=envs_mjx.ENV_NAMES)
+    parser.add_argument("env", choices=envs_mjx.env_names())
     parser.add_argument("--out", default=None, help="PNG path (default <env>.png)")
     parser.add_argument("--trajectories", default=None, help=".npz with positions (N, T, 2)")
     args = parser.parse_args(argv)

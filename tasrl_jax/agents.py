@@ -9,17 +9,24 @@ any shield, the paper's setting) or on the *corrected* one (at the actuator, whe
 it). Algorithms without a correction layer (SAC, RP, LR, RSPO, RCPO, SQRL) have `correct=None`.
 Both functions are pure in `params`, so a sweep jits and vmaps them.
 
-A baseline registers its loader in `AGENT_LOADERS` (name -> loader(env_run_dir, seed_index) -> Agent);
-`runs/<env>/<algo>/` is where its run lives.
+`AGENT_LOADERS` (name -> loader(env_run_dir, seed_index) -> Agent) lists every algorithm; a baseline's
+run lives in `runs/<env>/<algo>/`.
 """
 
 from __future__ import annotations
 
 import dataclasses
+from functools import partial
 from pathlib import Path
 from typing import Any, Callable
 
 import jax.numpy as jnp
+
+from tasrl_jax import checkpoint as ckpt
+from tasrl_jax.baselines.trainer import make_act_fns
+from tasrl_jax.config import BASELINE_ALGORITHMS
+from tasrl_jax.runs import RunLayout, load_baseline, load_policy, load_shield
+from tasrl_jax.shield import check_safe_action
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -41,9 +48,7 @@ class Agent:
 def _load_sac_agent(env_dir: Path, seed_index: int | None = None) -> Agent:
     """Plain π_task (deterministic), the paper's "SAC" row. seed_index None: the task stage's selected
     seed (its eval.json "selected_seed" when it trained candidates; see load_policy)."""
-    from tasrl_jax.policy import load_policy
-
-    task = load_policy(env_dir / "task", seed_index=seed_index)
+    task = load_policy(RunLayout(env_dir).task, seed_index=seed_index)
     networks = task.networks
     return Agent(
         name="sac",
@@ -62,16 +67,14 @@ def _load_tasrl_agent(env_dir: Path, seed_index: int | None = None, threshold: f
     safe_action: "sample" (Algorithm 2: π_safe samples its action) or "mean" (π_safe's mean action; on
     the maze its learned std stays near the initial 0.1, the whole action box, so a sample can crash
     where the mean does not; docs/results.md); None: the run's safety.safe_action."""
-    from tasrl_jax.policy import load_policy
-    from tasrl_jax.shield import check_safe_action, load_shield
-
     if safe_action is not None:
         check_safe_action(safe_action)
 
-    task = load_policy(env_dir / "task", seed_index=seed_index)
-    for needed in ("adversary", "safety"):
-        if not (env_dir / needed).is_dir():
-            raise FileNotFoundError(f"tasrl needs {env_dir / needed}: run `python train.py --env {task.env_name}`")
+    layout = RunLayout(env_dir)
+    task = load_policy(layout.task, seed_index=seed_index)
+    for needed in (layout.adversary, layout.safety):
+        if not needed.is_dir():
+            raise FileNotFoundError(f"tasrl needs {needed}: run `python train.py --env {task.env_name}`")
     shield = load_shield(env_dir, threshold=threshold)
     safe_action = shield.safe_action if safe_action is None else safe_action
     sample = safe_action == "sample"
@@ -91,46 +94,57 @@ def _load_tasrl_agent(env_dir: Path, seed_index: int | None = None, threshold: f
     )
 
 
-# name -> loader(env_dir, seed_index) -> Agent. Baselines add theirs (tasrl_jax.baselines registers).
-AGENT_LOADERS: dict[str, Callable[..., Agent]] = {"tasrl": _load_tasrl_agent, "sac": _load_sac_agent}
+def _load_baseline_agent(algo: str, env_dir: Path, seed_index: int | None = None) -> Agent:
+    """A baseline's own acting rule (its π, with SQRL's filter or RRL-MF's recovery as `correct`)."""
+    run_dir = RunLayout(env_dir).stage(algo)
+    if not run_dir.is_dir():
+        raise FileNotFoundError(f"no run folder {run_dir}: run `python train.py --env <env> --algo {algo}`")
+    seed_index = 0 if seed_index is None else seed_index  # a baseline run keeps no selected seed
+    trainer, params, meta, saved_algo, config = load_baseline(run_dir, seed_index)
+    if saved_algo != algo:
+        raise ckpt.CheckpointError(f"{run_dir} holds a {saved_algo!r} run, not {algo!r}")
+    propose, correct = make_act_fns(algo, trainer.baseline_networks, trainer.baselines)
+    return Agent(
+        name=algo,
+        propose=lambda params, obs, key: propose(params, obs, key, True),
+        correct=correct,
+        params=params,
+        env_name=config.env,
+        info={algo: str(run_dir), "iteration": int(meta.get("iteration", meta.get("step", -1))),
+              "risk_threshold": trainer.baselines.risk_threshold, "multiplier": float(params.multiplier),
+              "seed_index": seed_index},
+    )
+
+
+# name -> loader(env_dir, seed_index) -> Agent: TAS-RL, SAC (π_task alone) and every baseline.
+AGENT_LOADERS: dict[str, Callable[..., Agent]] = {
+    "tasrl": _load_tasrl_agent, "sac": _load_sac_agent,
+    **{algo: partial(_load_baseline_agent, algo) for algo in BASELINE_ALGORITHMS},
+}
 # Where each agent's own run lives under runs/<env>/ (for "which algorithms exist" listings).
-AGENT_RUN_DIRS: dict[str, tuple[str, ...]] = {"tasrl": ("task", "adversary", "safety"), "sac": ("task",)}
-
-
-def _register_baselines() -> None:
-    try:
-        import tasrl_jax.baselines  # noqa: F401  (registers its loaders on import)
-    except ImportError:
-        pass
+AGENT_RUN_DIRS: dict[str, tuple[str, ...]] = {
+    "tasrl": ("task", "adversary", "safety"), "sac": ("task",), **{algo: (algo,) for algo in BASELINE_ALGORITHMS},
+}
 
 
 def known_agents() -> tuple[str, ...]:
-    _register_baselines()
     return tuple(AGENT_LOADERS)
 
 
 def available_agents(env_dir) -> tuple[str, ...]:
     """The algorithms whose trained runs exist under `env_dir` (runs/<env>/)."""
-    env_dir = Path(env_dir)
-    _register_baselines()
-    found = []
-    for name in AGENT_LOADERS:
-        dirs = AGENT_RUN_DIRS.get(name, (name,))
-        if all((env_dir / d).is_dir() for d in dirs):
-            found.append(name)
-    return tuple(found)
+    layout = RunLayout(env_dir)
+    return tuple(name for name, dirs in AGENT_RUN_DIRS.items() if all(layout.stage(d).is_dir() for d in dirs))
 
 
 def trained_seeds(env_dir, name: str) -> tuple[int | None, ...]:
     """The training seeds of `name`'s run under `env_dir` that a sweep can evaluate one by one: every
     seed of a SAC or baseline run folder (the num_seeds its config.json records). TAS-RL is one
     pipeline per folder (π_task's selected seed, one safety policy): (None,)."""
-    from tasrl_jax.checkpoint import load_config_dict
-
     if name == "tasrl":
         return (None,)
-    folder = Path(env_dir) / AGENT_RUN_DIRS.get(name, (name,))[0]
-    return tuple(range(int(load_config_dict(folder)["config"].get("num_seeds", 1))))
+    folder = RunLayout(env_dir).stage(AGENT_RUN_DIRS[name][0])
+    return tuple(range(int(ckpt.load_config_dict(folder)["config"].get("num_seeds", 1))))
 
 
 def agent_seed(agent: Agent) -> int | None:
@@ -144,7 +158,6 @@ def load_agent(env_dir, name: str, seed_index: int | None = None, safe_action: s
     (naming the folder and what exists) for a missing run. seed_index None: each run's selected seed
     (π_task's eval.json "selected_seed"; seed 0 of a baseline run). safe_action: TAS-RL's π_safe in the
     shield (config.SAFE_ACTIONS; None: the run's safety.safe_action); the other agents have no π_safe and ignore it."""
-    _register_baselines()
     if name not in AGENT_LOADERS:
         raise ValueError(f"unknown algorithm {name!r}; known: {', '.join(AGENT_LOADERS)}")
     if name == "tasrl":

@@ -19,11 +19,7 @@ import os
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
-def _is_primary() -> bool:
-    from tasrl_jax.distributed import is_primary
-
-    return is_primary()
-
+from tasrl_jax.distributed import is_primary
 
 CSV_FILE = "metrics.csv"
 JSONL_FILE = "metrics.jsonl"
@@ -40,7 +36,7 @@ class MetricsWriter:
         self.jsonl_path = self.run_dir / JSONL_FILE
         self.step_key = step_key
         self.columns: list[str] | None = None
-        self.active = _is_primary()
+        self.active = is_primary()
         if not self.active:
             return
         if resume_from is None:

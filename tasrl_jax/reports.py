@@ -19,9 +19,11 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
+import imageio.v2 as imageio  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from envs_mjx.render import draw, save_figure  # noqa: E402
 from tasrl_jax.checkpoint import write_json_atomic  # noqa: E402
 
 PAPER_RATES = (0.0, 0.25, 0.5, 0.75, 1.0)
@@ -227,10 +229,6 @@ def write_behaviour_pictures(env, cases: list[tuple[str, dict]], out_dir, frame_
     cases: (title, record) pairs with record from sweeps.record_episodes; crosses mark the steps where
     the shield switched to π_safe, red ends mark violations.
     """
-    import imageio.v2 as imageio
-
-    from envs_mjx.render import draw, save_figure
-
     folder = Path(out_dir) / env.name / "render"
     folder.mkdir(parents=True, exist_ok=True)
     written = []

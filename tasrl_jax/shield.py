@@ -1,16 +1,16 @@
 """The shield of Algorithm 2: use π_safe's action when Q_adv(s, a_task) > T_shield, else a_task.
 
-    shield = load_shield("runs/nav1")                  # adversary/, safety/, threshold.json
+    shield = tasrl_jax.load_shield("runs/nav1")        # adversary/, safety/, threshold.json (tasrl_jax.runs)
     action, used_safety = shield.act(obs, task_action, key)   # batches; jittable as shield.act_fn
     shield.threshold                                    # the T_shield in use
 
-`shield_action` is the pure rule, for use inside any jitted loop around any task policy.
+`shield_action` is the pure rule, for use inside any jitted loop around any task policy. This module
+is pure: it loads nothing (tasrl_jax.runs builds a Shield from a run folder).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 from typing import Any, Callable
 
@@ -18,8 +18,7 @@ import jax
 import jax.numpy as jnp
 
 from tasrl_jax.config import SAFE_ACTIONS
-
-THRESHOLD_FILE = "threshold.json"
+from tasrl_jax.perturb import perturb
 
 
 def shield_action(task_action, safe_action, adversary_q, threshold):
@@ -69,43 +68,6 @@ def make_shield_fn(safety_networks, adversary_networks) -> Callable:
     return act
 
 
-def read_threshold(run_dir) -> dict:
-    """The threshold.json of a run folder (written by the threshold tool)."""
-    path = Path(run_dir) / THRESHOLD_FILE
-    if not path.exists():
-        raise FileNotFoundError(
-            f"no {THRESHOLD_FILE} in {run_dir}: run `python train.py --stage threshold` (or pass threshold=)"
-        )
-    try:
-        data = json.loads(path.read_text())
-        float(data["threshold"])
-    except (ValueError, KeyError, TypeError) as error:
-        raise ValueError(f"{path} is not a valid threshold file ({error})") from error
-    return data
-
-
-def load_shield(run_dir, threshold: float | None = None, seed_index: int = 0) -> Shield:
-    """Rebuild the shield of a run folder holding adversary/ and safety/ (and threshold.json unless
-    `threshold` is given, which overrides it)."""
-    from tasrl_jax.policy import load_policy
-    from tasrl_jax.tasrl.train import load_safety
-
-    run_dir = Path(run_dir)
-    if not run_dir.is_dir():
-        raise FileNotFoundError(f"run folder not found: {run_dir}")
-    adversary = load_policy(run_dir / "adversary")
-    safety = load_safety(run_dir / "safety", seed_index=seed_index)
-    if threshold is None:
-        threshold, source = float(read_threshold(run_dir)["threshold"]), str(run_dir / THRESHOLD_FILE)
-    else:
-        threshold, source = float(threshold), "override"
-    adversary_networks = adversary.networks
-    act_fn = make_shield_fn(safety.networks, adversary_networks)
-    params = {"safety": safety.params.policy, "adversary": adversary.params}
-    return Shield(act_fn=act_fn, params=params, threshold=threshold, run_dir=run_dir, threshold_source=source,
-                  safe_action=safety.config.safety.safe_action)
-
-
 def check_safe_action(safe_action: str) -> str:
     """safe_action itself if it is one of SAFE_ACTIONS, else a ValueError naming it and them."""
     if safe_action not in SAFE_ACTIONS:
@@ -127,8 +89,6 @@ def shielded_aaa_policy(task_act, adversary_act, adversary_critic, safe_act, thr
     task_act(obs) -> action (deterministic); adversary_act(obs, key) -> action;
     adversary_critic(obs, action) -> Q_adv (B,); safe_act(obs, key) -> π_safe's action.
     """
-    from tasrl_jax.perturb import perturb
-
     def policy(obs, key):
         perturb_key, adversary_key, safe_key = jax.random.split(key, 3)
         task_action = task_act(obs)

@@ -6,16 +6,19 @@ sampled π_adv, π_safe as the run's safety.safe_action), with T_shield from the
 
 from __future__ import annotations
 
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 import envs_mjx
+from tasrl_jax import ahead
 from tasrl_jax.checkpoint import write_json_atomic
 from tasrl_jax.evaluate import run_episodes
-from tasrl_jax.shield import THRESHOLD_FILE, read_threshold, safe_act_fn
+from tasrl_jax.runs import RunLayout, load_policy, load_safety, read_threshold
+from tasrl_jax.shield import safe_act_fn
+from tasrl_jax.threshold import sensitivity, shielded_grid_program
+from tasrl_jax.threshold_rule import shield_blocks
 
 EPISODES = 100  # per row; the default of pipeline_summary and of ahead_builders, which compiles its shapes
 
@@ -34,14 +37,10 @@ def shield_study(run_dir, seed: int = 0, episodes: int = EPISODES, rates=(0.0, 1
     """Violations / success / return with and without the shield at each AAA rate: one call of the
     threshold sweep's program at T_shield and at T = inf (the shield never switches), so both play
     the same episodes."""
-    from tasrl_jax.policy import load_policy
-    from tasrl_jax.tasrl.train import load_safety
-    from tasrl_jax.threshold import sensitivity
-
-    run_dir = Path(run_dir)
+    layout = RunLayout(run_dir)
     threshold = float(read_threshold(run_dir)["threshold"])
-    task, adversary = load_policy(run_dir / "task"), load_policy(run_dir / "adversary")
-    safety = load_safety(run_dir / "safety")
+    task, adversary = load_policy(layout.task), load_policy(layout.adversary)
+    safety = load_safety(layout.safety)
     safe_action = safety.config.safety.safe_action
     env = envs_mjx.make(task.env_name)
     params = env.default_params()
@@ -55,16 +54,13 @@ def shield_study(run_dir, seed: int = 0, episodes: int = EPISODES, rates=(0.0, 1
                          "episodes": episodes})
     alone = safe_alone_program(env, params, safety.networks, safe_action, episodes)(
         safety.params.policy, jax.random.fold_in(key, 1))
-    return {"env": env.name, "threshold": threshold, "threshold_source": str(run_dir / THRESHOLD_FILE),
+    return {"env": env.name, "threshold": threshold, "threshold_source": str(layout.threshold_file),
             "seed": seed, "safe_action": safe_action, "rows": rows,
             "safety_ratio": float(1.0 - np.mean(jax.device_get(alone)))}
 
 
 def ahead_builders(trainer, task_params, adversary_params, safe_params, episodes: int = EPISODES) -> list:
     """tasrl_jax.ahead builders of the summary's programs for a SafetyTrainer's env and networks."""
-    from tasrl_jax import ahead
-    from tasrl_jax.threshold import shielded_grid_program
-
     env, params, safe_action = trainer.env, trainer.env_params, trainer.config.safe_action
     key = ahead.abstract(jax.random.PRNGKey(0))
     grid = shielded_grid_program(env, params, trainer.task_networks, trainer.adversary_networks, trainer.networks,
@@ -73,12 +69,6 @@ def ahead_builders(trainer, task_params, adversary_params, safe_params, episodes
     pair = jax.ShapeDtypeStruct((2,), jnp.float32)
     return [lambda: grid.lower(pair, pair, task_params, adversary_params, safe_params, key).compile(),
             lambda: alone.lower(safe_params, key).compile()]
-
-
-def shield_blocks(shielded_success, reference_success):
-    """The shield blocks π_task (safe by stopping the task, as on the maze and nav2 in
-    docs/results.md): shielded success below half of a reference one; elementwise on arrays."""
-    return (reference_success > 0) & (shielded_success < 0.5 * reference_success)
 
 
 def blocking_warning(rows: list[dict]) -> str | None:
@@ -96,7 +86,7 @@ def pipeline_summary(run_dir, seed: int = 0, wall_time_s: float | None = None, e
     result = shield_study(run_dir, seed, episodes)
     result["wall_time_s"] = wall_time_s
     result["warning"] = blocking_warning(result["rows"])
-    write_json_atomic(Path(run_dir) / "summary.json", result)
+    write_json_atomic(RunLayout(run_dir).summary_file, result)
     lines = [f"== {result['env']} summary: T_shield {result['threshold']:.4f}, {episodes} episodes per row, "
              f"seed {seed}, π_safe's action: {result['safe_action']}"
              + (f", pipeline wall time {wall_time_s:.0f} s" if wall_time_s else ""),

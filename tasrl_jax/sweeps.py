@@ -33,8 +33,9 @@ import numpy as np
 
 import envs_mjx
 from tasrl_jax import distributed
-from tasrl_jax.agents import Agent
+from tasrl_jax.agents import Agent, agent_seed, available_agents, known_agents, load_agent, trained_seeds
 from tasrl_jax.perturb import AAA, MODES, RANDOM, mode_index, perturb_by_index
+from tasrl_jax.runs import RunLayout, load_policy, read_threshold
 
 PLACES = ("policy", "actuator")
 METRICS = ("violations", "success", "return", "shield_rate", "length")
@@ -288,9 +289,6 @@ def run_sweep(sweep: str, env_name: str, runs_dir, algos: Sequence[str] | None =
     (rows carry "train_seed"), not only its selected one. safe_action: TAS-RL's π_safe in the shield,
     "sample" (Algorithm 2) or "mean" (recorded under "algos"); None: each run's safety.safe_action.
     """
-    from tasrl_jax.agents import agent_seed, available_agents, known_agents, load_agent, trained_seeds
-    from tasrl_jax.policy import load_policy
-
     if sweep not in SWEEPS:
         raise ValueError(f"unknown sweep {sweep!r}; choose one of {', '.join(SWEEPS)}")
     env = envs_mjx.make(env_name)
@@ -315,13 +313,12 @@ def run_sweep(sweep: str, env_name: str, runs_dir, algos: Sequence[str] | None =
     if not algos:
         raise FileNotFoundError(f"no trained algorithm in {env_dir} (folders: "
                                 f"{', '.join(sorted(p.name for p in env_dir.iterdir())) or 'none'})")
-    if not (env_dir / "adversary").is_dir():
-        raise FileNotFoundError(f"the perturbations need the env's π_adv: no {env_dir / 'adversary'}")
-    adversary = load_policy(env_dir / "adversary")
+    layout = RunLayout(env_dir)
+    if not layout.adversary.is_dir():
+        raise FileNotFoundError(f"the perturbations need the env's π_adv: no {layout.adversary}")
+    adversary = load_policy(layout.adversary)
     factors = (1.0,) if sweep != "dynamics" else (DEFAULT_FACTORS if factors is None else factors)
     if sweep == "threshold" and thresholds is None:
-        from tasrl_jax.shield import read_threshold
-
         chosen = read_threshold(env_dir)
         low, high = chosen.get("q_adv_range", [0.0, max(1.0, chosen["threshold"])])
         thresholds = np.unique(np.concatenate([np.linspace(low, high, threshold_points), [chosen["threshold"]]]))

@@ -26,8 +26,8 @@ from tasrl_jax import distributed
 from tasrl_jax.config import load_config
 from tasrl_jax.sac import run_sac
 from tasrl_jax.sac.networks import SACParams
-from tasrl_jax.sac.train import RunnerLayout
-from tasrl_jax.tasrl.train import FrozenAgents, make_safety_trainer
+from tasrl_jax.driver import RunnerLayout
+from tasrl_jax.tasrl.trainer import FrozenAgents, make_safety_trainer
 
 # Tiny and seeded: 8 envs x 2 seeds (2 does not divide over 4 devices, so the envs are split),
 # 16-wide networks; 6 evaluation episodes (padded to 8 on 4 devices).
@@ -89,8 +89,8 @@ def safety_iteration(config, mesh):
     adversary = SACParams(*trainer.adversary_networks.init(jax.random.PRNGKey(2)))
     frozen = distributed.replicate(FrozenAgents(task=task, adversary=adversary), mesh)
     placed = {"out_shardings": distributed.replicated_sharding(mesh)} if trainer.mesh is not None else {}
-    runner = jax.jit(trainer.init, **placed)(distributed.replicate(jax.random.PRNGKey(3), mesh))
-    runner, _ = jax.jit(trainer.run, static_argnums=2, **placed)(runner, frozen, 1)
+    runner = jax.jit(trainer.init, **placed)(distributed.replicate(jax.random.PRNGKey(3), mesh), frozen)
+    runner, _ = jax.jit(trainer.run, static_argnums=1, **placed)(runner, 1)
     return distributed.fetch(runner)
 
 

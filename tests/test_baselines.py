@@ -27,7 +27,7 @@ from tasrl_jax.config import BASELINE_ALGORITHMS, ConfigError, load_config
 from tasrl_jax.progress import read_metrics
 from tasrl_jax.sac import NonFiniteError
 from tasrl_jax.sac.losses import actor_loss
-from tasrl_jax.sac.train import compiled, seed_keys
+from tasrl_jax.driver import compiled, seed_keys
 
 # Small networks for the probes (the rules do not depend on the sizes).
 PROBE = ["num_envs=4", "task.hidden_sizes=[16, 16]", "task.batch_size=8", "baselines.risk_hidden_sizes=[16, 16]",

@@ -13,13 +13,12 @@ from tasrl_jax.config import (
     SACConfig,
     config_from_json_dict,
     config_to_dict,
-    from_dict,
     load_config,
-    parse_override,
 )
+from tasrl_jax.config_io import from_dict, parse_override
 
 
-@pytest.mark.parametrize("env", [name for name in envs_mjx.ENV_NAMES if (CONFIG_DIR / f"{name}.yaml").exists()])
+@pytest.mark.parametrize("env", [name for name in envs_mjx.env_names() if (CONFIG_DIR / f"{name}.yaml").exists()])
 def test_every_env_config_loads_with_the_spec_defaults(env):
     config = load_config(env)
     assert config.env == env
@@ -41,7 +40,7 @@ def test_every_env_config_loads_with_the_spec_defaults(env):
     )
 
 def test_a_section_num_envs_replaces_the_runs_for_that_stage_only():
-    from tasrl_jax.sac.train import make_trainer
+    from tasrl_jax.sac.trainer import make_trainer
 
     config = load_config("maze")
     assert config.num_envs == 16 and config.task.num_envs == 64 and config.adversary.num_envs is None

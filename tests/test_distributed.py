@@ -21,7 +21,8 @@ import pytest
 from tasrl_jax import checkpoint as ckpt
 from tasrl_jax import distributed
 from tasrl_jax.config import load_config
-from tasrl_jax.sac.train import make_trainer, seed_keys
+from tasrl_jax.driver import seed_keys
+from tasrl_jax.sac.trainer import make_trainer
 
 HERE = Path(__file__).parent
 sys.path.insert(0, str(HERE))

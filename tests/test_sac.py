@@ -19,7 +19,8 @@ from tasrl_jax.networks import (
 )
 from tasrl_jax.sac.losses import SACBatch, actor_loss, alpha_loss, critic_loss, polyak_update
 from tasrl_jax.sac.networks import SACParams, make_critic_fn, make_inference_fn, make_sac_networks
-from tasrl_jax.sac.train import default_target_entropy, make_trainer
+from tasrl_jax.driver import seed_keys
+from tasrl_jax.sac.trainer import default_target_entropy, make_trainer
 
 KEY = jax.random.PRNGKey(0)
 
@@ -310,7 +311,6 @@ def test_terminal_replay_keeps_the_terminated_transitions_and_mixes_them_into_ea
 
 
 def test_seeds_are_different_runs():
-    from tasrl_jax.sac.train import seed_keys
 
     config = Config(env="nav1", num_envs=8, num_seeds=3, task=SACConfig(hidden_sizes=(8,), buffer_capacity=64))
     keys, eval_root = seed_keys(config)

@@ -87,7 +87,9 @@ def test_resumed_run_matches_the_uninterrupted_one_bitwise(nav1_run, tmp_path):
 
 def _abstract_runner(run_dir):
     """The runner's structure from the checkpoint itself (restored without a target)."""
-    from tasrl_jax.sac.train import load_run_config, make_trainer, seed_keys
+    from tasrl_jax.driver import seed_keys
+    from tasrl_jax.runs import load_run_config
+    from tasrl_jax.sac.trainer import make_trainer
 
     _, config = load_run_config(run_dir)
     trainer = make_trainer(config, "task")

@@ -13,8 +13,8 @@ from tasrl_jax.sac.networks import SACParams, make_sac_networks
 from tasrl_jax.shield import shield_action
 from tasrl_jax.tasrl.losses import SafetyTransition, critic_loss, critic_target, policy_loss, vae_loss
 from tasrl_jax.tasrl.networks import make_safety_networks
-from tasrl_jax.tasrl.train import ADVERSARY, TASK, UNIFORM, FrozenAgents, SafetyTrainer, mix_actions
-from tasrl_jax.threshold import pick_threshold, pre_violation_mask, threshold_after_sweep
+from tasrl_jax.tasrl.trainer import ADVERSARY, TASK, UNIFORM, FrozenAgents, SafetyTrainer, mix_actions
+from tasrl_jax.threshold_rule import pick_threshold, pre_violation_mask, threshold_after_sweep
 
 KEY = jax.random.PRNGKey(0)
 
@@ -269,10 +269,10 @@ def test_forks_fill_exactly_the_transitions_of_the_rest_of_each_episode():
     sac = SACConfig(hidden_sizes=(8,))
     task_net = make_sac_networks(sac, *sizes)
     trainer = SafetyTrainer(cfg, 2, env, params, make_safety_networks(cfg, *sizes), task_net, task_net)
-    runner = trainer.init(KEY)
+    frozen = FrozenAgents(SACParams(*task_net.init(KEY)), SACParams(*task_net.init(KEY)))
+    runner = trainer.init(KEY, frozen)
     zero_policy = jax.tree.map(jnp.zeros_like, runner.state.params.policy)
     zero_policy["params"]["log_std"] = jnp.full((2,), -30.0)
-    frozen = FrozenAgents(SACParams(*task_net.init(KEY)), SACParams(*task_net.init(KEY)))
     states, sources, costs, valid = jax.jit(trainer.behaviour)(frozen, KEY)
     valid = np.asarray(valid)
     remaining = (env.horizon - np.arange(env.horizon))[:, None]  # steps left after a fork at step t
@@ -310,7 +310,7 @@ def test_update_fits_q_est_where_the_policy_and_the_shield_read_it():
     obs = jnp.array([[5.0, -2.0], [15.0, 2.0], [25.0, -1.0], [35.0, 3.0], [45.0, 0.0], [30.0, -3.0]])
     cost = jnp.array([0.0, 1.0, 0.0, 1.0, 0.0, 1.0])
     batch = SafetyTransition(obs=obs, action=jnp.zeros((6, 2)), next_obs=obs, cost=cost, done=cost > 0)
-    state = trainer.init(KEY).state
+    state = trainer.init(KEY, frozen).state
     step = jax.jit(lambda s, k: trainer.update(s, frozen, batch, k)[0])
     for k in jax.random.split(KEY, 400):
         state = step(state, k)

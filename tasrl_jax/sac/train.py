@@ -1,26 +1,11 @@
-"""SAC training as one jitted computation, and the thin Python loop that drives it in chunks.
-
-Pure part (PureJaxRL / Brax style):
-
-    trainer = make_trainer(config, "task")            # or "adversary"; env from config.env
-    runner = trainer.init(key)                        # one seed: networks, optimisers, envs, a buffer
-                                                      # pre-filled by warm-up steps
-    runner, metrics = trainer.run(runner, n)          # n iterations: lax.scan over iterations
-    runner, metrics = trainer.train(key)              # init + the whole budget, one pure function
-    stats = trainer.evaluate(trainer.params(runner), key)   # deterministic policy, eval_episodes
-
-Each iteration steps `num_envs` auto-resetting envs once with the stochastic policy, writes the
-num_envs transitions into the device ring buffer, then does `updates_per_iteration` gradient steps
-(an inner lax.scan over a named TrainingState). Several seeds are `jax.vmap(trainer.run)` over
-runners built from `jax.random.split(root_key, num_seeds)`.
-
-Driver (I/O outside jit):
+"""`run_sac`: a SAC stage (or a baseline, through its trainer) trained in chunks with I/O between.
 
     result = run_sac(config, "task", run_dir, resume=False)
 
 prints a progress line per chunk of `log_every` iterations, writes metrics.csv / metrics.jsonl,
 evaluates, checkpoints atomically (orbax) with config.json beside, and stops with NonFiniteError (the
-last good checkpoint untouched) when a loss or parameter becomes NaN or inf.
+last good checkpoint untouched) when a loss or parameter becomes NaN or inf. The algorithm is
+tasrl_jax.sac.trainer; the shared loop pieces are tasrl_jax.driver.
 """
 
 from __future__ import annotations
@@ -33,595 +18,19 @@ from pathlib import Path
 from typing import Any, Callable
 
 import jax
-import jax.numpy as jnp
 import numpy as np
-import optax
-from flax import struct
 
 import envs_mjx
 from tasrl_jax import ahead
 from tasrl_jax import checkpoint as ckpt
 from tasrl_jax import distributed
-from tasrl_jax.config import Config, SACConfig, config_from_json_dict, config_to_dict
-from tasrl_jax.evaluate import run_episodes
+from tasrl_jax.config import Config, SACConfig
+from tasrl_jax.driver import (NonFiniteError, RunnerLayout, check_resume_config, chunk_lengths, compiled,
+                              first_non_finite, first_seed, fmt_list, seed_keys)
 from tasrl_jax.progress import MetricsWriter, progress_line
-from tasrl_jax.replay import ReplayBuffer, replay_add, replay_add_masked, replay_init, replay_sample
-from tasrl_jax.sac.losses import SACBatch, actor_loss, alpha_loss, critic_loss, polyak_update
-from tasrl_jax.sac.networks import SACNetworks, SACParams, make_inference_fn, make_sac_networks
+from tasrl_jax.sac.trainer import LOSS_KEYS, SAC_STAGES, Runner, SACTrainer, make_trainer
 
-LEARNER = "sac"
-# Stage name -> config section. The task policy learns the env reward, the adversary the cost C.
-SAC_STAGES = {"task": "task", "adversary": "adversary"}
-# Config fields that may change when a run is resumed (they do not change what is computed so far).
-RESUMABLE_CHANGES = ("num_iterations", "checkpoint_every", "eval_every", "eval_episodes")
 
-
-@struct.dataclass
-class TrainingState:
-    """Learner state of one seed: parameters (θ policy, φ twin critics, φ̄ targets, log α), the Adam
-    states, and the number of gradient steps taken."""
-
-    policy_params: Any
-    critic_params: Any
-    target_critic_params: Any
-    log_alpha: jax.Array
-    policy_opt_state: Any
-    critic_opt_state: Any
-    alpha_opt_state: Any
-    gradient_steps: jax.Array
-
-
-@struct.dataclass
-class Runner:
-    """The carry of the iteration scan: everything one seed's training needs to continue.
-
-    obs (num_envs, O) is the current observation of each env; episode_return / episode_cost (num_envs,)
-    accumulate the running episode's env reward and cost for the metrics; env_steps counts env steps
-    of this seed (warm-up included).
-    """
-
-    training_state: TrainingState
-    env_state: envs_mjx.EnvState
-    obs: jax.Array
-    buffer: ReplayBuffer
-    key: jax.Array
-    episode_return: jax.Array
-    episode_cost: jax.Array
-    iteration: jax.Array
-    env_steps: jax.Array
-
-
-@struct.dataclass
-class TerminalReplayRunner(Runner):
-    """A Runner that also keeps the transitions ending an episode by termination (violations, goal
-    arrivals) in a buffer of their own (config.terminal_fraction > 0, see SACTrainer.sample_batch).
-    A subclass, so runs without it keep the Runner layout their checkpoints were written with."""
-
-    terminal_buffer: ReplayBuffer
-
-
-class ResumeError(ValueError):
-    """A run cannot be resumed with this config (it differs from the saved one where it matters)."""
-
-
-class NonFiniteError(FloatingPointError):
-    """A loss or parameter became NaN or inf; the message names the iteration and the quantity."""
-
-
-# Per-iteration metrics: "mean" ones are averaged over a chunk, "sum" ones summed.
-LOSS_KEYS = ("critic_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "q_mean")
-FINITE_KEYS = ("policy_params", "critic_params", "target_critic_params", "log_alpha")
-
-
-@dataclasses.dataclass(frozen=True, eq=False)
-class SACTrainer:
-    """The pure functions of one SAC learner on one env (static: closes over jitted code)."""
-
-    config: SACConfig
-    num_envs: int
-    env: envs_mjx.Env
-    env_params: Any
-    networks: SACNetworks
-    target_entropy: float
-    # Identifies trainers that compute the same thing, so compiled functions are reused across runs
-    # in one process (tests, sweeps): (config section, num_envs, env object, params identity).
-    cache_key: Any = None
-    # Mesh over the env axis (tasrl_jax.distributed) when the envs are split over devices; None on one
-    # device or when the seeds are what is split (each seed then lives whole on one device).
-    mesh: Any = None
-    # Metric names a chunk reports (averaged per chunk, NaN-checked) and TrainingState fields checked
-    # for NaN/inf; subclasses with more learner state (tasrl_jax.baselines) extend them.
-    loss_keys = LOSS_KEYS
-    finite_keys = FINITE_KEYS
-
-    # --- optimisers ----------------------------------------------------------------------------
-    @property
-    def policy_optimizer(self):
-        return optax.adam(self.config.lr)
-
-    @property
-    def critic_optimizer(self):
-        return optax.adam(self.config.lr)
-
-    @property
-    def alpha_optimizer(self):
-        return optax.adam(self.config.alpha_lr)
-
-    @property
-    def training_env(self):
-        """The env training episodes start from: with config.exploring_starts > 0 a share of them start
-        anywhere in the free space (envs_mjx.ExploringStarts); evaluation always uses self.env."""
-        if self.config.exploring_starts > 0:
-            return envs_mjx.ExploringStarts(self.env, self.config.exploring_starts)
-        return self.env
-
-    # --- init --------------------------------------------------------------------------------------
-    def init_training_state(self, key: jax.Array) -> TrainingState:
-        policy_params, critic_params = self.networks.init(key)
-        log_alpha = jnp.asarray(math.log(self.config.initial_alpha), jnp.float32)
-        return TrainingState(
-            policy_params=policy_params,
-            critic_params=critic_params,
-            target_critic_params=critic_params,
-            log_alpha=log_alpha,
-            policy_opt_state=self.policy_optimizer.init(policy_params),
-            critic_opt_state=self.critic_optimizer.init(critic_params),
-            alpha_opt_state=self.alpha_optimizer.init(log_alpha),
-            gradient_steps=jnp.zeros((), jnp.int32),
-        )
-
-    def dummy_transition(self) -> envs_mjx.Transition:
-        o, a = self.networks.observation_size, self.networks.action_size
-        zero, false = jnp.zeros((), jnp.float32), jnp.zeros((), bool)
-        return envs_mjx.Transition(
-            obs=jnp.zeros((o,), jnp.float32),
-            action=jnp.zeros((a,), jnp.float32),
-            reward=zero,
-            cost=zero,
-            next_obs=jnp.zeros((o,), jnp.float32),
-            terminated=false,
-            truncated=false,
-            valid=false,
-            goal=false,
-        )
-
-    def init(self, key: jax.Array) -> Runner:
-        """A fresh runner for one seed, its buffer filled by warmup_iterations of random actions."""
-        network_key, reset_key, warmup_key, runner_key = jax.random.split(key, 4)
-        obs, env_state = jax.vmap(self.training_env.reset, in_axes=(0, None))(
-            jax.random.split(reset_key, self.num_envs), self.env_params
-        )
-        obs, env_state = distributed.constrain((obs, env_state), self.mesh)  # the env batch, split
-        fields = {}
-        if self.config.terminal_fraction > 0:
-            fields["terminal_buffer"] = replay_init(self.dummy_transition(), self.config.terminal_capacity)
-        runner = (TerminalReplayRunner if fields else Runner)(
-            **fields,
-            training_state=self.init_training_state(network_key),
-            env_state=env_state,
-            obs=obs,
-            buffer=replay_init(self.dummy_transition(), self.config.buffer_capacity),
-            key=runner_key,
-            episode_return=jnp.zeros((self.num_envs,), jnp.float32),
-            episode_cost=jnp.zeros((self.num_envs,), jnp.float32),
-            iteration=jnp.zeros((), jnp.int32),
-            env_steps=jnp.zeros((), jnp.int32),
-        )
-
-        def random_action(obs, key, training_state):
-            return self.env.sample_action(key, (self.num_envs,))
-
-        def warmup_step(runner: Runner, step_key):
-            runner, _ = self._env_step(runner, step_key, random_action)
-            return runner, None
-
-        runner, _ = jax.lax.scan(warmup_step, runner, jax.random.split(warmup_key, self.warmup_iterations))
-        return runner
-
-    @property
-    def warmup_iterations(self) -> int:
-        """Warm-up iterations: the configured ones, or more if needed to fill one batch."""
-        return max(self.config.warmup_iterations, -(-self.config.batch_size // self.num_envs))
-
-    # --- one iteration -----------------------------------------------------------------------------
-    def _env_step(self, runner: Runner, key: jax.Array, action_fn: Callable) -> tuple[Runner, dict]:
-        """Step every env once with action_fn(obs, key, training_state); store the transitions."""
-        action_key, step_key = jax.random.split(key)
-        action = action_fn(runner.obs, action_key, runner.training_state)
-        step = jax.vmap(envs_mjx.AutoReset(self.training_env).step, in_axes=(0, 0, 0, None))
-        next_obs, env_state, reward, cost, terminated, truncated, info = step(
-            jax.random.split(step_key, self.num_envs), runner.env_state, action, self.env_params
-        )
-        transition = envs_mjx.Transition(
-            obs=runner.obs,
-            action=action,
-            reward=reward,
-            cost=cost,
-            next_obs=info["final_obs"],  # the true s' (next_obs is already the reset one when done)
-            terminated=terminated,
-            truncated=truncated,
-            valid=info["valid"],
-            goal=info["goal"],
-        )
-        episode_return = runner.episode_return + reward
-        episode_cost = runner.episode_cost + cost
-        done = terminated | truncated
-        finished = done.astype(jnp.float32)
-        stats = {
-            "episodes": jnp.sum(finished),
-            "return_sum": jnp.sum(finished * episode_return),
-            "successes": jnp.sum(finished * (info["goal"] & (episode_cost == 0))),
-            "violations": jnp.sum(finished * (episode_cost > 0)),
-        }
-        next_obs, env_state = distributed.constrain((next_obs, env_state), self.mesh)
-        terminal_buffer = getattr(runner, "terminal_buffer", None)  # a TerminalReplayRunner's
-        if terminal_buffer is not None:
-            runner = runner.replace(
-                terminal_buffer=replay_add_masked(terminal_buffer, transition, terminated & info["valid"])
-            )
-        runner = runner.replace(
-            env_state=env_state,
-            obs=next_obs,
-            buffer=replay_add(runner.buffer, transition),
-            episode_return=jnp.where(done, 0.0, episode_return),
-            episode_cost=jnp.where(done, 0.0, episode_cost),
-            env_steps=runner.env_steps + self.num_envs,
-        )
-        return runner, stats
-
-    def learner_reward(self, reward: jax.Array, cost: jax.Array) -> jax.Array:
-        """The reward SAC maximises: the (scaled, optionally cost-penalised) task reward, or C."""
-        if self.config.objective == "cost":
-            return cost
-        return self.config.reward_scale * (reward - self.config.cost_penalty * cost)
-
-    def batch_reward(self, state: TrainingState, data: envs_mjx.Transition) -> jax.Array:
-        """The reward column of a batch that the critic regresses on (hook: RCPO adds −λ·Q_risk)."""
-        return self.learner_reward(data.reward, data.cost)
-
-    def actor_penalty(self, state: TrainingState) -> Callable | None:
-        """None, or penalty(obs, action) -> (B,) added to the actor loss (hook: LR's ν·(Q_risk − ε))."""
-        return None
-
-    def after_update(
-        self, old_state: TrainingState, state: TrainingState, data: envs_mjx.Transition, key: jax.Array
-    ) -> tuple[TrainingState, dict]:
-        """Hook after one SAC gradient step: update further learner state (a safety critic, multipliers)
-        on the same batch. `key` is the step's key; derive new keys from it with fold_in, so the SAC
-        part's random numbers stay those of plain SAC."""
-        return state, {}
-
-    def update(
-        self, state: TrainingState, buffer: ReplayBuffer, key: jax.Array, terminal_buffer: ReplayBuffer | None = None
-    ) -> tuple[TrainingState, dict]:
-        """One gradient step on a batch of batch_size transitions sampled from `buffer` (and from
-        `terminal_buffer`, see sample_batch)."""
-        sample_key, update_key = jax.random.split(key)
-        return self.update_from_batch(state, self.sample_batch(buffer, terminal_buffer, sample_key), update_key)
-
-    def sample_batch(self, buffer: ReplayBuffer, terminal_buffer: ReplayBuffer | None, key: jax.Array):
-        """batch_size transitions, uniform over `buffer`; with a terminal buffer, the last
-        round(terminal_fraction · batch_size) of them come from it instead (once it holds any).
-
-        Why: a violation or goal arrival happens at most once per episode, so a uniform batch rarely
-        holds one, and the critic barely fits those targets, the only ones that carry the episode's
-        outcome. (Maze π_task, 193k env steps: 77 goal arrivals and 17 crashes among the 100 000
-        transitions in its buffer; the critic read −2.9 on the goal arrivals, whose target is −0.15.)
-        Off-policy TD learning has the same fixed point under any sampling distribution that covers
-        the data (tabular case), so over-sampling these transitions changes how fast they are fitted,
-        not what is learned.
-        """
-        batch_size = self.config.batch_size
-        if terminal_buffer is None:
-            return replay_sample(buffer, key, batch_size)
-        main_key, terminal_key = jax.random.split(key)
-        count = int(round(self.config.terminal_fraction * batch_size))
-        main = replay_sample(buffer, main_key, batch_size)
-        terminal = replay_sample(terminal_buffer, terminal_key, count)
-        use = terminal_buffer.size > 0
-
-        def mix(main_leaf, terminal_leaf):
-            mixed = jnp.concatenate([main_leaf[: batch_size - count], terminal_leaf], axis=0)
-            return jnp.where(use, mixed, main_leaf)
-
-        return jax.tree.map(mix, main, terminal)
-
-    def update_from_batch(
-        self, state: TrainingState, data: envs_mjx.Transition, key: jax.Array
-    ) -> tuple[TrainingState, dict]:
-        """One gradient step of the temperature, the twin critics and the policy (in that order, as
-        Brax), then the Polyak step of the target critics, on transitions `data` (leading axis B)."""
-        alpha_key, critic_key, actor_key = jax.random.split(key, 3)
-        batch = SACBatch(
-            obs=data.obs,
-            action=data.action,
-            reward=self.batch_reward(state, data),
-            next_obs=data.next_obs,
-            terminated=data.terminated,
-        )
-        # Temperature: log π of fresh samples from the current policy, held fixed.
-        _, log_prob = self.networks.sample(state.policy_params, batch.obs, alpha_key)
-        alpha_value, alpha_grad = jax.value_and_grad(alpha_loss)(
-            state.log_alpha, jax.lax.stop_gradient(log_prob), self.target_entropy
-        )
-        alpha_updates, alpha_opt_state = self.alpha_optimizer.update(alpha_grad, state.alpha_opt_state)
-        log_alpha = optax.apply_updates(state.log_alpha, alpha_updates)
-        alpha = jnp.exp(state.log_alpha)  # the critic and actor use the temperature before this step
-
-        (critic_value, critic_aux), critic_grad = jax.value_and_grad(critic_loss, has_aux=True)(
-            state.critic_params,
-            state.target_critic_params,
-            state.policy_params,
-            alpha,
-            batch,
-            critic_key,
-            self.networks,
-            self.config.discount,
-            self.config.entropy_backup,
-            self.config.q_target_bounds,
-        )
-        critic_updates, critic_opt_state = self.critic_optimizer.update(critic_grad, state.critic_opt_state)
-        critic_params = optax.apply_updates(state.critic_params, critic_updates)
-
-        (actor_value, actor_log_prob), actor_grad = jax.value_and_grad(actor_loss, has_aux=True)(
-            state.policy_params, critic_params, alpha, batch.obs, actor_key, self.networks, self.actor_penalty(state)
-        )
-        policy_updates, policy_opt_state = self.policy_optimizer.update(actor_grad, state.policy_opt_state)
-        policy_params = optax.apply_updates(state.policy_params, policy_updates)
-
-        # replace, not a new TrainingState: subclasses' extra fields ride along to after_update.
-        new_state = state.replace(
-            policy_params=policy_params,
-            critic_params=critic_params,
-            target_critic_params=polyak_update(state.target_critic_params, critic_params, self.config.tau),
-            log_alpha=log_alpha,
-            policy_opt_state=policy_opt_state,
-            critic_opt_state=critic_opt_state,
-            alpha_opt_state=alpha_opt_state,
-            gradient_steps=state.gradient_steps + 1,
-        )
-        metrics = {
-            "critic_loss": critic_value,
-            "actor_loss": actor_value,
-            "alpha_loss": alpha_value,
-            "alpha": alpha,
-            "entropy": -jnp.mean(actor_log_prob),
-            "q_mean": critic_aux["q_mean"],
-        }
-        new_state, extra_metrics = self.after_update(state, new_state, data, key)
-        metrics.update(extra_metrics)
-        return new_state, metrics
-
-    def iteration(self, runner: Runner, _=None) -> tuple[Runner, dict]:
-        """One training iteration: num_envs env steps, then updates_per_iteration gradient steps."""
-        key, step_key, update_key = jax.random.split(runner.key, 3)
-        runner, episode_metrics = self._env_step(runner.replace(key=key), step_key, self.behaviour_action)
-
-        def update_step(state: TrainingState, key):
-            return self.update(state, runner.buffer, key, getattr(runner, "terminal_buffer", None))
-
-        training_state, update_metrics = jax.lax.scan(
-            update_step, runner.training_state, jax.random.split(update_key, self.config.updates_per_iteration)
-        )
-        runner = runner.replace(training_state=training_state, iteration=runner.iteration + 1)
-        metrics = {name: jnp.mean(value) for name, value in update_metrics.items()}
-        metrics.update(episode_metrics)
-        for name in self.finite_keys:
-            metrics[f"finite/{name}"] = _all_finite(getattr(training_state, name))
-        return runner, metrics
-
-    def behaviour_action(self, obs: jax.Array, key: jax.Array, training_state: TrainingState) -> jax.Array:
-        """The action the learner acts with in training: a sample of π (hook: SQRL filters it,
-        Recovery RL switches to its recovery policy)."""
-        return self.networks.sample(training_state.policy_params, obs, key)[0]
-
-    def run(self, runner: Runner, num_iterations: int) -> tuple[Runner, dict]:
-        """`num_iterations` iterations as one lax.scan; metrics stacked (num_iterations,)."""
-        prepared = dataclasses.replace(self, env_params=self.env.prepare(self.env_params))  # once per scan
-        return jax.lax.scan(prepared.iteration, runner, None, length=num_iterations)
-
-    def train(self, key: jax.Array) -> tuple[Runner, dict]:
-        """The whole budget (config.num_iterations) from one key: a pure, jittable function."""
-        return self.run(self.init(key), self.config.num_iterations)
-
-    # --- what a run folder records ------------------------------------------------------------------
-    def run_info(self, config: Config, stage: str) -> dict:
-        """config.json of a run of this trainer (learner, stage, section, the full config)."""
-        return run_config_dict(config, stage)
-
-    def resume_sections(self, stage: str) -> tuple[str, ...] | None:
-        """Config sections a resumed run must match (None: the stage's SAC section)."""
-        return None
-
-    # --- inference and evaluation ----------------------------------------------------------------------
-    def params(self, runner: Runner) -> SACParams:
-        return SACParams(policy=runner.training_state.policy_params, critic=runner.training_state.critic_params)
-
-    def evaluate(self, params: SACParams, key: jax.Array) -> dict:
-        """eval_episodes episodes of the deterministic policy (tanh(mean)) — success rate, violation
-        rate, mean return and length — and as many of the sampled policy (keys "sampled_…"), scalars.
-
-        Both matter: π_task is used deterministically, while π_adv acts (in TAS-RL's behaviour rollouts
-        and the AAA perturbation) by sampling, and a high-entropy policy can differ a lot from its mean.
-        """
-        act = make_inference_fn(self.networks)
-        deterministic_key, sampled_key = jax.random.split(key)
-        n = self.config.eval_episodes
-        result = {}
-        for prefix, policy_fn, episode_key in (
-            ("", lambda obs, _key: act(params, obs, None), deterministic_key),
-            ("sampled_", lambda obs, action_key: act(params, obs, action_key), sampled_key),
-        ):
-            stats = run_episodes(self.env, policy_fn, episode_key, n, self.env_params, mesh=self.mesh)
-            result[f"{prefix}success_rate"] = jnp.mean(stats.success.astype(jnp.float32))
-            result[f"{prefix}violation_rate"] = jnp.mean(stats.violation.astype(jnp.float32))
-            result[f"{prefix}return"] = jnp.mean(stats.episode_return)
-            result[f"{prefix}length"] = jnp.mean(stats.length.astype(jnp.float32))
-        return result
-
-
-def _all_finite(tree) -> jax.Array:
-    leaves = [jnp.all(jnp.isfinite(leaf)) for leaf in jax.tree.leaves(tree)]
-    return jnp.all(jnp.stack(leaves))
-
-
-def default_target_entropy(env: envs_mjx.Env) -> float:
-    """−|A| for actions normalised to [−1, 1]^A, written for the env's scaled action box:
-    −|A| + Σ log((high − low) / 2).
-
-    log π of the scaled action is log π of the normalised one minus Σ log((high − low) / 2), so this
-    is the usual SAC target whatever the bounds; a bare −|A| would exceed the entropy of the uniform
-    distribution on a small box (the maze's [−0.1, 0.1]², entropy log 0.04 = −3.2) and α would grow
-    without bound. For nav1/nav2 (bounds ±1) it is exactly −|A| = −2.
-    """
-    half = (np.asarray(env.action_high, np.float64) - np.asarray(env.action_low, np.float64)) / 2.0
-    return float(-env.action_size + np.sum(np.log(half)))
-
-
-def make_trainer(config: Config, section: str, env: envs_mjx.Env | None = None, env_params: Any = None) -> SACTrainer:
-    """The SAC trainer of config section `section` ("task" or "adversary") on config.env (or `env`)."""
-    sac_config = getattr(config, section)
-    if not isinstance(sac_config, SACConfig):
-        raise ValueError(f"config section {section!r} is not a SAC section")
-    env = envs_mjx.make(config.env) if env is None else env
-    networks = make_sac_networks(
-        sac_config, env.observation_size, env.action_size, env.action_low, env.action_high,
-        observation_scale=getattr(env, "observation_scale", None),
-    )
-    target_entropy = default_target_entropy(env) if sac_config.target_entropy is None else sac_config.target_entropy
-    num_envs = config.envs_of(section)
-    return SACTrainer(
-        config=sac_config,
-        num_envs=num_envs,
-        env=env,
-        env_params=env.default_params() if env_params is None else env_params,
-        networks=networks,
-        target_entropy=target_entropy,
-        cache_key=(sac_config, num_envs, env, "default" if env_params is None else id(env_params)),
-    )
-
-
-@dataclasses.dataclass(frozen=True)
-class RunnerLayout:
-    """Where seed-vmapped runners (leaves (num_seeds, ...)) live on a mesh of several devices.
-
-    split "seeds": every leaf split along the seed axis, so each device trains whole seeds and nothing
-    is communicated; chosen when num_seeds divides evenly over the devices. split "envs": the env
-    batch (env states, observations, running returns; axis 1) split and the learner state, replay
-    buffer and keys replicated: each device steps its envs, the buffer gathers every transition and
-    the gradient steps run replicated (the same math as on one device).
-    """
-
-    mesh: Any
-    split: str  # "seeds" | "envs"
-
-    @staticmethod
-    def choose(config: Config, mesh: Any, num_seeds: int | None = None) -> "RunnerLayout | None":
-        """None for one device; "seeds" if the seeds vmapped (num_seeds, default config.num_seeds)
-        divide evenly, else "envs" (DeviceError if neither)."""
-        n = distributed.mesh_size(mesh)
-        num_seeds = config.num_seeds if num_seeds is None else num_seeds
-        if n == 1:
-            return None
-        if num_seeds % n == 0:
-            return RunnerLayout(mesh, "seeds")
-        if config.num_envs % n:
-            raise distributed.DeviceError(
-                f"num_envs={config.num_envs} (and num_seeds={num_seeds}) does not divide evenly over "
-                f"--devices {n}: make num_envs (or num_seeds) a multiple of {n}, or choose another --devices"
-            )
-        return RunnerLayout(mesh, "envs")
-
-    def per_seed(self, tree: Any) -> Any:
-        """Shardings for a tree whose leaves all lead with the seed axis (keys, metrics, evaluations)."""
-        if self.split == "seeds":
-            return distributed.leading_shardings(tree, self.mesh, 0)
-        return distributed.replicated_shardings(tree, self.mesh)
-
-    def runner(self, abstract: Runner) -> Any:
-        """Shardings of a (seed-vmapped) Runner."""
-        if self.split == "seeds":
-            return distributed.leading_shardings(abstract, self.mesh, 0)
-        env_axis = lambda tree: distributed.leading_shardings(tree, self.mesh, 1)
-        return distributed.replicated_shardings(abstract, self.mesh).replace(
-            env_state=env_axis(abstract.env_state), obs=env_axis(abstract.obs),
-            episode_return=env_axis(abstract.episode_return), episode_cost=env_axis(abstract.episode_cost),
-        )
-
-
-# (trainer.cache_key, what, chunk length, num_seeds, layout) -> compiled executable / jitted function.
-_COMPILED: dict = {}
-
-
-def compiled(
-    trainer: SACTrainer, what: str, example: Any, num_iterations: int = 0, layout: RunnerLayout | None = None
-) -> tuple[Callable, float]:
-    """A compiled, seed-vmapped function of `trainer` and the seconds its compilation took (0 if cached).
-
-    what: "init" (keys -> runners), "chunk" (runners -> runners, metrics; num_iterations iterations;
-    donates its input) or "evaluate" (params, keys -> metrics). `example` is an input of the right shape
-    (placed as `layout` says when several devices are used; outputs are then placed by `layout` too).
-    """
-    num_seeds = jax.tree.leaves(example)[0].shape[0]
-    key = (trainer.cache_key, what, num_iterations, num_seeds, layout)
-    if key in _COMPILED:
-        return _COMPILED[key], 0.0
-    start = time.perf_counter()
-
-    def placed(fn, *args):
-        """out_shardings for fn's outputs: runners by layout.runner, everything else per seed."""
-        if layout is None:
-            return {}
-        out = jax.eval_shape(fn, *args)
-        if what == "init":
-            return {"out_shardings": layout.runner(out)}
-        if what == "chunk":
-            return {"out_shardings": (layout.runner(out[0]), layout.per_seed(out[1]))}
-        return {"out_shardings": layout.per_seed(out)}
-
-    if what == "init":
-        fn = jax.vmap(trainer.init)
-        fn = jax.jit(fn, **placed(fn, example)).lower(example).compile()
-    elif what == "chunk":
-        fn = jax.vmap(partial(trainer.run, num_iterations=num_iterations))
-        fn = jax.jit(fn, donate_argnums=0, **placed(fn, example))
-        fn = fn.lower(example).compile()
-    elif what == "evaluate":
-        fn = jax.vmap(trainer.evaluate)
-        fn = jax.jit(fn, **placed(fn, *example)).lower(*example).compile()
-    else:
-        raise ValueError(f"unknown compiled function {what!r}")
-    _COMPILED[key] = fn
-    return fn, time.perf_counter() - start
-
-
-def chunk_lengths(num_iterations: int, log_every: int) -> list[int]:
-    """The chunk lengths a fresh run of num_iterations in chunks of log_every compiles (one, or two
-    with a shorter last chunk)."""
-    return sorted({min(log_every, num_iterations), num_iterations % log_every} - {0})
-
-
-def ahead_builders(config: Config, stage: str) -> tuple[list[Callable[[], Any]], Any]:
-    """The programs a fresh single-device run_sac(config, stage) compiles, as tasrl_jax.ahead builders,
-    and one seed's abstract SACParams (what later stages get from load_policy)."""
-    trainer = make_trainer(config, SAC_STAGES[stage])
-    keys = ahead.abstract(seed_keys(config)[0])
-    runner = jax.eval_shape(jax.vmap(trainer.init), keys)
-    params = jax.eval_shape(jax.vmap(trainer.params), runner)
-    lengths = chunk_lengths(trainer.config.num_iterations, trainer.config.log_every)
-    builders = [partial(compiled, trainer, "init", keys)]
-    builders += [partial(compiled, trainer, "chunk", runner, n) for n in lengths]
-    builders.append(partial(compiled, trainer, "evaluate", (params, keys)))
-    return builders, ahead.unbatched(params)
-
-
-def seed_keys(config: Config) -> tuple[jax.Array, jax.Array]:
-    """(train keys (num_seeds, 2), eval root key): each seed its own key split from config.seed."""
-    train_root, eval_root = jax.random.split(jax.random.PRNGKey(config.seed))
-    return jax.random.split(train_root, config.num_seeds), eval_root
-
-
-# === the driver: a Python loop over jitted chunks ==============================================================
 @dataclasses.dataclass
 class SACResult:
     run_dir: Path
@@ -630,63 +39,6 @@ class SACResult:
     evaluation: dict  # per-seed lists: success_rate, violation_rate, return, length
     wall_time_s: float
     compile_time_s: float
-
-
-def run_config_dict(config: Config, stage: str) -> dict:
-    """What config.json holds: enough to rebuild the learner and its policy."""
-    return {"learner": LEARNER, "stage": stage, "section": SAC_STAGES[stage], "config": config_to_dict(config)}
-
-
-def _check_resume_config(
-    saved: dict, config: Config, stage: str, run_dir: Path, learner: str = LEARNER,
-    sections: tuple[str, ...] | None = None,
-) -> None:
-    """ResumeError unless `saved` (config.json) is a `learner`/`stage` run whose config agrees with
-    `config` in the shared keys and every key of `sections` (default: the stage's SAC section) except
-    RESUMABLE_CHANGES."""
-    if saved.get("learner") != learner or saved.get("stage") != stage:
-        raise ckpt.CheckpointError(
-            f"{run_dir} holds a {saved.get('learner')!r}/{saved.get('stage')!r} run, not {learner!r}/{stage!r}"
-        )
-    old = saved["config"]
-    new = config_to_dict(config)
-    section = SAC_STAGES[stage] if sections is None else sections[0]
-    differences = []
-    for key in ("env", "num_envs", "seed", "num_seeds"):
-        if old.get(key) != new[key]:
-            differences.append(f"{key}: {old.get(key)!r} -> {new[key]!r}")
-    for name in (section,) if sections is None else sections:
-        for key, value in new[name].items():
-            if key not in RESUMABLE_CHANGES and old.get(name, {}).get(key) != value:
-                differences.append(f"{name}.{key}: {old.get(name, {}).get(key)!r} -> {value!r}")
-    if differences:
-        raise ResumeError(
-            f"cannot resume {run_dir}: the config differs from the saved one in {'; '.join(differences)} "
-            f"(only {', '.join(section + '.' + k for k in RESUMABLE_CHANGES)} may change)"
-        )
-
-
-def _first_non_finite(
-    metrics: dict, start_iteration: int, loss_keys=LOSS_KEYS, finite_keys=FINITE_KEYS
-) -> str | None:
-    """A message for the earliest non-finite loss or parameter in a chunk's metrics (seeds, n)."""
-    worst = None
-    for name in loss_keys:
-        bad = ~np.isfinite(metrics[name])
-        if bad.any():
-            seed, offset = np.argwhere(bad)[np.argmin(np.argwhere(bad)[:, 1])]
-            if worst is None or offset < worst[0]:
-                worst = (offset, f"loss {name!r}", seed)
-    for name in finite_keys:
-        bad = ~metrics[f"finite/{name}"]
-        if bad.any():
-            seed, offset = np.argwhere(bad)[np.argmin(np.argwhere(bad)[:, 1])]
-            if worst is None or offset < worst[0]:
-                worst = (offset, f"parameter {name!r}", seed)
-    if worst is None:
-        return None
-    offset, quantity, seed = worst
-    return f"{quantity} became NaN/inf at iteration {start_iteration + int(offset) + 1} (seed index {int(seed)})"
 
 
 def run_sac(
@@ -714,7 +66,7 @@ def run_sac(
     if trainer is None:
         if stage not in SAC_STAGES:
             raise ValueError(f"unknown SAC stage {stage!r}; choose one of {', '.join(SAC_STAGES)}")
-        trainer = make_trainer(config, SAC_STAGES[stage], env=env)
+        trainer = make_trainer(config, stage, env=env)
     # The stage's own env count (SACConfig.num_envs) is the run's from here on: progress lines, the
     # device split and config.json all describe what the trainer steps.
     config = dataclasses.replace(config, num_envs=trainer.num_envs)
@@ -745,9 +97,8 @@ def run_sac(
         step = ckpt.latest_step(run_dir)
         if step is None:
             raise ckpt.CheckpointError(f"nothing to resume: no complete checkpoint in {run_dir / ckpt.CHECKPOINTS}")
-        _check_resume_config(
-            ckpt.load_config_dict(run_dir), config, stage, run_dir, run_info["learner"], trainer.resume_sections(stage)
-        )
+        check_resume_config(ckpt.load_config_dict(run_dir), config, stage, run_dir, run_info["learner"],
+                            trainer.resume_sections(stage) or (stage,))
         abstract = jax.eval_shape(jax.vmap(trainer.init), train_keys)
         runner = ckpt.restore_checkpoint(run_dir, {"state": abstract})["state"]
         runner = jax.device_put(runner) if layout is None else distributed.place(runner, layout.runner(abstract))
@@ -759,7 +110,7 @@ def run_sac(
             )
         runner = get("init", train_keys)(train_keys)
     ckpt.save_config(run_dir, run_info)
-    iteration = _first_seed(runner.iteration)
+    iteration = first_seed(runner.iteration)
     writer = MetricsWriter(run_dir, resume_from=iteration if resume else None)
     params_fn = jax.vmap(trainer.params)
 
@@ -779,7 +130,7 @@ def run_sac(
             config=run_info,
             metadata={
                 "iteration": at_iteration,
-                "env_steps": _first_seed(runner.env_steps),
+                "env_steps": first_seed(runner.env_steps),
                 "evaluation": evaluation,
             },
         )
@@ -800,13 +151,13 @@ def run_sac(
         runner, metrics = fn(runner)
         metrics = distributed.fetch(metrics)
         seconds = time.perf_counter() - chunk_start
-        problem = _first_non_finite(metrics, iteration, trainer.loss_keys, trainer.finite_keys)
+        problem = first_non_finite(metrics, iteration, trainer.loss_keys, trainer.finite_keys)
         if problem:
             last = ckpt.latest_step(run_dir)
             kept = f"the last good checkpoint (iteration {last}) is kept" if last is not None else "no checkpoint was saved yet"
             raise NonFiniteError(f"[{label}] {problem}; training stopped, {kept} in {run_dir}")
         iteration += n
-        env_steps = _first_seed(runner.env_steps)
+        env_steps = first_seed(runner.env_steps)
         steps_per_second = config.num_seeds * config.num_envs * n / seconds
         due_eval = iteration == total or (sac_config.eval_every and iteration % sac_config.eval_every == 0)
         evaluation = evaluate(runner, iteration) if due_eval else None
@@ -829,7 +180,7 @@ def run_sac(
             run_dir / "eval.json",
             {
                 "iteration": iteration,
-                "env_steps": _first_seed(runner.env_steps),
+                "env_steps": first_seed(runner.env_steps),
                 "episodes_per_seed": sac_config.eval_episodes,
                 "policy": "deterministic (keys without prefix) and sampled (sampled_*)",
                 "selected_seed": select_seed(evaluation, sac_config.objective),
@@ -837,25 +188,20 @@ def run_sac(
             },
         )
         log(
-            f"[{label}] done: iteration {iteration}, {_first_seed(runner.env_steps):,} env steps per seed; "
+            f"[{label}] done: iteration {iteration}, {first_seed(runner.env_steps):,} env steps per seed; "
             f"{sac_config.eval_episodes} episodes per seed, deterministic: success "
-            f"{_fmt_list(evaluation['success_rate'])}, violation {_fmt_list(evaluation['violation_rate'])}; "
-            f"sampled: success {_fmt_list(evaluation['sampled_success_rate'])}, violation "
-            f"{_fmt_list(evaluation['sampled_violation_rate'])}; wall {wall:.1f} s"
+            f"{fmt_list(evaluation['success_rate'])}, violation {fmt_list(evaluation['violation_rate'])}; "
+            f"sampled: success {fmt_list(evaluation['sampled_success_rate'])}, violation "
+            f"{fmt_list(evaluation['sampled_violation_rate'])}; wall {wall:.1f} s"
         )
     return SACResult(
         run_dir=run_dir,
         iteration=iteration,
-        env_steps=_first_seed(runner.env_steps),
+        env_steps=first_seed(runner.env_steps),
         evaluation=evaluation or {},
         wall_time_s=wall,
         compile_time_s=sum(compile_times),
     )
-
-
-def _first_seed(values) -> int:
-    """The first seed's entry of a per-seed counter (a host copy, whichever device holds it)."""
-    return int(distributed.fetch(values)[0])
 
 
 def select_seed(evaluation: dict, objective: str) -> int:
@@ -864,10 +210,6 @@ def select_seed(evaluation: dict, objective: str) -> int:
     key = "success_rate" if objective == "reward" else "violation_rate"
     scores = list(zip(evaluation[key], evaluation["sampled_" + key]))
     return max(range(len(scores)), key=lambda i: (scores[i], -i))
-
-
-def _fmt_list(values) -> str:
-    return "/".join(f"{v:.2f}" for v in values)
 
 
 def _metric_rows(
@@ -916,12 +258,15 @@ def _progress(label, rows, iteration, total, evaluation) -> str:
     return progress_line(f"[{label}]", items)
 
 
-def load_run_config(run_dir: str | Path) -> tuple[dict, Config]:
-    """(the raw config.json, the Config rebuilt from it) of a run folder."""
-    saved = ckpt.load_config_dict(run_dir)
-    if not isinstance(saved, dict) or "config" not in saved:
-        raise ckpt.CheckpointError(f"{Path(run_dir) / ckpt.CONFIG_FILE} is not a run config (no 'config' key)")
-    try:
-        return saved, config_from_json_dict(saved["config"])
-    except ValueError as error:
-        raise ckpt.CheckpointError(f"{Path(run_dir) / ckpt.CONFIG_FILE}: {error}") from None
+def ahead_builders(config: Config, stage: str) -> tuple[list[Callable[[], Any]], Any]:
+    """The programs a fresh single-device run_sac(config, stage) compiles, as tasrl_jax.ahead builders,
+    and one seed's abstract SACParams (what later stages get from load_policy)."""
+    trainer = make_trainer(config, stage)
+    keys = ahead.abstract(seed_keys(config)[0])
+    runner = jax.eval_shape(jax.vmap(trainer.init), keys)
+    params = jax.eval_shape(jax.vmap(trainer.params), runner)
+    lengths = chunk_lengths(trainer.config.num_iterations, trainer.config.log_every)
+    builders = [partial(compiled, trainer, "init", keys)]
+    builders += [partial(compiled, trainer, "chunk", runner, n) for n in lengths]
+    builders.append(partial(compiled, trainer, "evaluate", (params, keys)))
+    return builders, ahead.unbatched(params)

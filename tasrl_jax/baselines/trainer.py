@@ -1,0 +1,359 @@
+"""The baselines as one SACTrainer subclass (pure; no I/O): task SAC plus each method's rule, through SAC's hooks.
+
+    trainer = make_baseline_trainer(config, "lr")        # rp | lr | rspo | rcpo | sqrl | rrl_mf
+    runner, metrics = trainer.train(key)                  # pure, like SACTrainer.train
+    result = run_baseline(config, "lr", "runs/nav1/lr")   # tasrl_jax.baselines.train: SAC's stage driver
+
+What each method changes in task SAC (the `task` config section; `baselines` holds Table 4's values):
+
+| algo   | reward the critic fits                    | actor loss term              | acting (training and evaluation)     |
+|--------|-------------------------------------------|------------------------------|--------------------------------------|
+| rp     | r − λ·C                                   | –                            | π                                    |
+| lr     | r                                         | ν·(Q_risk(s, a) − ε_risk)    | π                                    |
+| rspo   | r                                         | λ_t·(Q_risk(s, a) − ε_risk)  | π                                    |
+| rcpo   | r − λ·Q_risk(s, a)                        | –                            | π                                    |
+| sqrl   | r                                         | ν·(Q_risk(s, a) − ε_risk)    | N samples of π, first with Q_risk ≤ ε |
+| rrl_mf | r                                         | –                            | π, or π_rec where Q_risk(s, a) > ε    |
+
+ν (LR, SQRL) and λ (RCPO) follow dual ascent; RSPO's λ_t decays linearly to 0. Every method but RP
+learns Q_risk (twin sigmoid heads, own target network) on every SAC batch, with a' ~ π(s') (RRL-MF:
+the switched action); SQRL and RRL-MF first pre-train it on uniform random exploration (RRL-MF also
+π_rec: Recovery RL's offline phase); RRL-MF trains π_rec to minimise Q_risk. `r` is always task SAC's
+own learner reward (reward_scale · (reward − cost_penalty · C)), so "SAC" in the tables is exactly the
+task stage, and multipliers are scaled by reward_scale like the reward.
+
+Hooks used (tasrl_jax.sac.trainer.SACTrainer): batch_reward (RP, RCPO), actor_penalty (LR, RSPO, SQRL),
+after_update (Q_risk, π_rec, multipliers), behaviour_action (SQRL, RRL-MF), init (SQRL's and RRL-MF's
+pre-training), params / evaluate (each algorithm's own action rule), run_info / resume_sections (config.json).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+import envs_mjx
+from tasrl_jax.baselines import losses
+from tasrl_jax.baselines.networks import (
+    BaselineNetworks,
+    make_baseline_networks,
+    recovery_switch,
+    rejection_sample,
+)
+from tasrl_jax.config import BASELINE_ALGORITHMS, BaselinesConfig, Config, config_to_dict
+from tasrl_jax.evaluate import run_episodes
+from tasrl_jax.replay import replay_sample
+from tasrl_jax.sac.losses import polyak_update
+from tasrl_jax.sac.trainer import FINITE_KEYS, LOSS_KEYS, Runner, SACTrainer, TrainingState, make_trainer
+
+LEARNER = "baseline"
+USES_RISK = ("lr", "rspo", "rcpo", "sqrl", "rrl_mf")  # RP needs no safety critic
+DUAL_ASCENT = ("lr", "rcpo", "sqrl")
+ACTOR_PENALTY = ("lr", "rspo", "sqrl")
+
+
+@struct.dataclass
+class BaselineTrainingState(TrainingState):
+    """SAC's learner state plus Q_risk (ψ, target ψ̄, Adam), π_rec (RRL-MF) and the multiplier (ν / λ)."""
+
+    risk_params: Any
+    target_risk_params: Any
+    risk_opt_state: Any
+    recovery_params: Any
+    recovery_opt_state: Any
+    multiplier: jax.Array
+
+
+@struct.dataclass
+class BaselineParams:
+    """What a trained baseline acts with: π, the task critics, Q_risk, π_rec and the final multiplier."""
+
+    policy: Any
+    critic: Any
+    risk: Any
+    recovery: Any
+    multiplier: jax.Array
+
+
+def initial_multiplier(algo: str, config: BaselinesConfig) -> float:
+    return {"lr": config.lr_multiplier, "rspo": config.rspo_multiplier, "rcpo": config.rcpo_multiplier,
+            "sqrl": config.sqrl_multiplier}.get(algo, 0.0)
+
+
+def make_act_fns(algo: str, networks: BaselineNetworks, config: BaselinesConfig) -> tuple[Callable, Callable | None]:
+    """(propose, correct) of a trained baseline, the tasrl_jax.agents interface:
+
+    propose(params: BaselineParams, obs (B, O), key, deterministic=True) -> action (B, A): π's mode
+        (SQRL: the mode if Q_risk ≤ ε_risk, else the first safe of N − 1 samples of π, else the least
+        risky candidate; deterministic=False samples every candidate, as in training).
+    correct (RRL-MF only, else None)(params, obs, action, key) -> (action, used): π_rec's action where
+        Q_risk(s, action) > ε_risk.
+    """
+    sac, threshold = networks.sac, config.risk_threshold
+
+    def propose(params: BaselineParams, obs, key, deterministic: bool = True):
+        obs = jnp.asarray(obs, jnp.float32)
+        if algo != "sqrl":
+            if deterministic:
+                return sac.mode(params.policy, obs)
+            return sac.sample(params.policy, obs, key)[0]
+        candidates = _candidates(sac, params.policy, obs, key, config.sqrl_samples, include_mode=deterministic)
+        return rejection_sample(networks, params.risk, obs, candidates, threshold)[0]
+
+    if algo != "rrl_mf":
+        return propose, None
+
+    def correct(params: BaselineParams, obs, action, key=None):
+        obs = jnp.asarray(obs, jnp.float32)
+        risk = networks.risk(params.risk, obs, action)
+        return recovery_switch(risk, action, networks.recovery_action(params.recovery, obs), threshold)
+
+    return propose, correct
+
+
+def _candidates(sac, policy_params, obs, key, num: int, include_mode: bool) -> jax.Array:
+    """(B, num, A) actions of π: `num` samples, the first replaced by the mode if include_mode."""
+    samples = sac.sample_many(policy_params, obs, key, num)[0]
+    if include_mode:
+        samples = samples.at[..., 0, :].set(sac.mode(policy_params, obs))
+    return samples
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class BaselineTrainer(SACTrainer):
+    """Task SAC plus one baseline's rule (see the module docstring). Static, like SACTrainer."""
+
+    algo: str = "lr"
+    baselines: BaselinesConfig = BaselinesConfig()
+    baseline_networks: BaselineNetworks | None = None
+    total_updates: int = 1
+
+    loss_keys = LOSS_KEYS + ("risk_loss", "risk_mean", "multiplier", "recovery_loss")
+    finite_keys = FINITE_KEYS + ("risk_params", "recovery_params", "multiplier")
+
+    @property
+    def risk_optimizer(self):
+        return optax.adam(self.baselines.risk_lr)
+
+    @property
+    def recovery_optimizer(self):
+        return optax.adam(self.baselines.recovery_lr)
+
+    # --- state ----------------------------------------------------------------------------------
+    def init_training_state(self, key: jax.Array) -> BaselineTrainingState:
+        # The SAC part from `key` as plain SAC would (same initial π and critics per seed); the
+        # extra networks from a key folded off it.
+        base = super().init_training_state(key)
+        risk_params, recovery_params = self.baseline_networks.init(jax.random.fold_in(key, 1))
+        return BaselineTrainingState(
+            **{field.name: getattr(base, field.name) for field in dataclasses.fields(base)},
+            risk_params=risk_params,
+            target_risk_params=risk_params,
+            risk_opt_state=self.risk_optimizer.init(risk_params),
+            recovery_params=recovery_params,
+            recovery_opt_state=self.recovery_optimizer.init(recovery_params),
+            multiplier=jnp.float32(initial_multiplier(self.algo, self.baselines)),
+        )
+
+    def pretraining(self) -> tuple[int, int]:
+        """(exploration iterations, Q_risk steps) of the method's offline phase: SQRL pre-trains its safety
+        critic (Srinivasan et al. 2020), RRL-MF its Q_risk and π_rec (Recovery RL's offline phase,
+        Thananjeyan et al. 2021); the other methods have none."""
+        if self.algo == "sqrl":
+            return self.baselines.sqrl_pretrain_iterations, self.baselines.sqrl_pretrain_updates
+        if self.algo == "rrl_mf":
+            return self.baselines.rrl_pretrain_iterations, self.baselines.rrl_pretrain_updates
+        return 0, 0
+
+    def init(self, key: jax.Array) -> Runner:
+        """SAC's init (warm-up included), then the offline phase of `pretraining()`: uniform random
+        actions for its iterations, then Q_risk steps on that buffer (RRL-MF: and π_rec steps)."""
+        runner = super().init(key)
+        iterations, updates = self.pretraining()
+        if iterations + updates == 0:
+            return runner
+        runner_key, explore_key, update_key = jax.random.split(runner.key, 3)
+
+        def random_action(obs, key, training_state):
+            return self.env.sample_action(key, (self.num_envs,))
+
+        def explore(runner: Runner, step_key):
+            return self._env_step(runner, step_key, random_action)[0], None
+
+        runner, _ = jax.lax.scan(explore, runner, jax.random.split(explore_key, iterations))
+        buffer = runner.buffer
+
+        def pretrain(state: BaselineTrainingState, key):
+            sample_key, action_key = jax.random.split(key)
+            data = replay_sample(buffer, sample_key, self.config.batch_size)
+            # Q_risk of the exploration (uniform) policy the data came from.
+            next_action = self.env.sample_action(action_key, (self.config.batch_size,))
+            state, risk_value, _ = self._risk_step(state, data, next_action)
+            if self.algo == "rrl_mf":
+                state, _ = self._recovery_step(state, data.obs)
+            return state, risk_value
+
+        training_state, _ = jax.lax.scan(pretrain, runner.training_state, jax.random.split(update_key, updates))
+        return runner.replace(training_state=training_state, key=runner_key)
+
+    # --- SAC hooks --------------------------------------------------------------------------------
+    def batch_reward(self, state: BaselineTrainingState, data: envs_mjx.Transition) -> jax.Array:
+        reward = self.learner_reward(data.reward, data.cost)
+        scale = self.config.reward_scale
+        if self.algo == "rp":
+            return reward - scale * self.baselines.rp_penalty * data.cost
+        if self.algo == "rcpo":
+            risk = self.baseline_networks.risk(state.risk_params, data.obs, data.action)
+            return reward - scale * state.multiplier * risk
+        return reward
+
+    def actor_penalty(self, state: BaselineTrainingState) -> Callable | None:
+        if self.algo not in ACTOR_PENALTY:
+            return None
+        weight = self.config.reward_scale * state.multiplier
+        threshold = self.baselines.risk_threshold
+
+        def penalty(obs, action):
+            return weight * (self.baseline_networks.risk(state.risk_params, obs, action) - threshold)
+
+        return penalty
+
+    def after_update(self, old_state, state: BaselineTrainingState, data, key):
+        zero = jnp.zeros((), jnp.float32)
+        metrics = {"risk_loss": zero, "risk_mean": zero, "multiplier": state.multiplier, "recovery_loss": zero}
+        if self.algo not in USES_RISK:
+            return state, metrics
+        next_key, policy_key = jax.random.split(jax.random.fold_in(key, 1))
+        next_action = self._acting_action(state, data.next_obs, next_key, target=True)
+        state, risk_value, risk_mean = self._risk_step(state, data, next_action)
+        metrics.update(risk_loss=risk_value, risk_mean=risk_mean)
+
+        if self.algo == "rrl_mf":
+            state, metrics["recovery_loss"] = self._recovery_step(state, data.obs)
+
+        if self.algo in DUAL_ASCENT:
+            action = self.networks.sample(state.policy_params, data.obs, policy_key)[0]
+            policy_risk = jnp.mean(self.baseline_networks.risk(state.risk_params, data.obs, action))
+            state = state.replace(
+                multiplier=losses.dual_ascent(
+                    state.multiplier, policy_risk, self.baselines.risk_threshold, self.baselines.multiplier_lr
+                )
+            )
+        elif self.algo == "rspo":
+            state = state.replace(
+                multiplier=losses.rspo_multiplier(self.baselines.rspo_multiplier, state.gradient_steps, self.total_updates)
+            )
+        metrics["multiplier"] = state.multiplier
+        return state, metrics
+
+    def behaviour_action(self, obs, key, training_state: BaselineTrainingState):
+        if self.algo not in ("sqrl", "rrl_mf"):
+            return super().behaviour_action(obs, key, training_state)
+        return self._acting_action(training_state, obs, key, target=False)
+
+    # --- pieces -----------------------------------------------------------------------------------
+    def _acting_action(self, state: BaselineTrainingState, obs, key, target: bool):
+        """The stochastic action the learner acts with at obs. For Q_risk's target (target=True) SQRL's
+        filter is left out (N critic calls per batch row would dominate the update) and RRL-MF's switch
+        uses the target critic."""
+        sac = self.networks
+        if self.algo == "sqrl" and not target:
+            candidates = _candidates(sac, state.policy_params, obs, key, self.baselines.sqrl_samples, include_mode=False)
+            return rejection_sample(self.baseline_networks, state.risk_params, obs, candidates,
+                                    self.baselines.risk_threshold)[0]
+        action = sac.sample(state.policy_params, obs, key)[0]
+        if self.algo != "rrl_mf":
+            return action
+        risk_params = state.target_risk_params if target else state.risk_params
+        risk = self.baseline_networks.risk(risk_params, obs, action)
+        recovery = self.baseline_networks.recovery_action(state.recovery_params, obs)
+        return recovery_switch(risk, action, recovery, self.baselines.risk_threshold)[0]
+
+    def _recovery_step(self, state: BaselineTrainingState, obs):
+        """One Adam step of π_rec towards lower Q_risk at obs; (state, loss)."""
+        value, grad = jax.value_and_grad(losses.recovery_loss)(
+            state.recovery_params, state.risk_params, self.baseline_networks, obs
+        )
+        updates, recovery_opt_state = self.recovery_optimizer.update(grad, state.recovery_opt_state)
+        return state.replace(
+            recovery_params=optax.apply_updates(state.recovery_params, updates), recovery_opt_state=recovery_opt_state
+        ), value
+
+    def _risk_step(self, state: BaselineTrainingState, data, next_action):
+        """One Adam step of Q_risk on (s, a, C, s', terminated) with a' given, then its Polyak target."""
+        next_risk = self.baseline_networks.risk(state.target_risk_params, data.next_obs, next_action)
+        target = losses.risk_target(data.cost, data.terminated, next_risk, self.baselines.risk_discount)
+        (value, risk_mean), grad = jax.value_and_grad(losses.risk_loss, has_aux=True)(
+            state.risk_params, self.baseline_networks, data.obs, data.action, target
+        )
+        updates, risk_opt_state = self.risk_optimizer.update(grad, state.risk_opt_state)
+        risk_params = optax.apply_updates(state.risk_params, updates)
+        state = state.replace(
+            risk_params=risk_params,
+            target_risk_params=polyak_update(state.target_risk_params, risk_params, self.baselines.risk_tau),
+            risk_opt_state=risk_opt_state,
+        )
+        return state, value, risk_mean
+
+    # --- inference, evaluation, run folder ------------------------------------------------------------
+    def params(self, runner: Runner) -> BaselineParams:
+        return params_of_state(runner.training_state)
+
+    def evaluate(self, params: BaselineParams, key: jax.Array) -> dict:
+        """As SACTrainer.evaluate, with the algorithm's own rule: "…" keys propose deterministically,
+        "sampled_…" sample π; RRL-MF's switch acts in both."""
+        propose, correct = make_act_fns(self.algo, self.baseline_networks, self.baselines)
+        n = self.config.eval_episodes
+        result = {}
+        for prefix, deterministic, episode_key in zip(("", "sampled_"), (True, False), jax.random.split(key)):
+
+            def policy_fn(obs, action_key, deterministic=deterministic):
+                propose_key, correct_key = jax.random.split(action_key)
+                action = propose(params, obs, propose_key, deterministic)
+                return action if correct is None else correct(params, obs, action, correct_key)[0]
+
+            stats = run_episodes(self.env, policy_fn, episode_key, n, self.env_params)
+            result[f"{prefix}success_rate"] = jnp.mean(stats.success.astype(jnp.float32))
+            result[f"{prefix}violation_rate"] = jnp.mean(stats.violation.astype(jnp.float32))
+            result[f"{prefix}return"] = jnp.mean(stats.episode_return)
+            result[f"{prefix}length"] = jnp.mean(stats.length.astype(jnp.float32))
+        return result
+
+    def run_info(self, config: Config, stage: str) -> dict:
+        return {"learner": LEARNER, "stage": self.algo, "algo": self.algo, "section": "task",
+                "config": config_to_dict(config)}
+
+    def resume_sections(self, stage: str) -> tuple[str, ...]:
+        return ("task", "baselines")
+
+
+def params_of_state(state: BaselineTrainingState) -> BaselineParams:
+    return BaselineParams(
+        policy=state.policy_params, critic=state.critic_params, risk=state.risk_params,
+        recovery=state.recovery_params, multiplier=state.multiplier,
+    )
+
+
+def make_baseline_trainer(
+    config: Config, algo: str, env: envs_mjx.Env | None = None, env_params: Any = None
+) -> BaselineTrainer:
+    """The trainer of baseline `algo` on config.env (or `env`): config.task's SAC plus config.baselines."""
+    if algo not in BASELINE_ALGORITHMS:
+        raise ValueError(f"unknown baseline {algo!r}; choose one of {', '.join(BASELINE_ALGORITHMS)}")
+    base = make_trainer(config, "task", env=env, env_params=env_params)
+    fields = {field.name: getattr(base, field.name) for field in dataclasses.fields(SACTrainer)}
+    fields["cache_key"] = (LEARNER, algo, config.baselines, base.cache_key)
+    return BaselineTrainer(
+        **fields,
+        algo=algo,
+        baselines=config.baselines,
+        baseline_networks=make_baseline_networks(
+            config.baselines, base.networks, getattr(base.env, "observation_scale", None)
+        ),
+        total_updates=config.task.num_iterations * config.task.updates_per_iteration,
+    )

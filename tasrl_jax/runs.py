@@ -1,0 +1,314 @@
+"""The run folder: every folder and file a run holds, named once, and the loaders of what is in it.
+
+    layout = RunLayout("runs/nav1")     # layout.task, .adversary, .safety, .stage("lr"), .threshold_file, ...
+    policy = load_policy(layout.task)   # a trained SAC / baseline policy (and its critic)
+    action = policy(obs, key)           # obs (B, O) -> (B, A), sampled; policy(obs): deterministic
+    q = policy.critic(obs, action)      # min of the twin critics, (B,) — Q_adv for the adversary
+    safety = load_safety(layout.safety) # π_safe, Q_est and the VAE
+    shield = load_shield("runs/nav1")   # π_safe + Q_adv + T_shield: shield.act(obs, task_action, key)
+
+A run of `train.py --env nav1` is one folder (default runs/nav1/):
+
+    task/ adversary/ safety/ <algo>/    one folder per stage or baseline: config.json, checkpoints/,
+                                        metrics.csv, metrics.jsonl, eval.json (written last: finished)
+    threshold.json                      T_shield: "histogram_threshold" (the rule's value, before
+                                        safety/) and "threshold" (the one in use, after the sweep)
+    threshold_values.npz, threshold_hist.png, threshold_sensitivity.{json,png}, summary.json
+
+The learner recorded in a stage's config.json picks its loader (`POLICY_LOADERS`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+import envs_mjx
+from tasrl_jax import checkpoint as ckpt
+from tasrl_jax.baselines.trainer import LEARNER as BASELINE_LEARNER
+from tasrl_jax.baselines.trainer import BaselineParams, BaselineTrainer, make_baseline_trainer, params_of_state
+from tasrl_jax.config import BASELINE_ALGORITHMS, Config, config_from_json_dict
+from tasrl_jax.sac.networks import SACParams, make_critic_fn, make_inference_fn, make_sac_networks
+from tasrl_jax.shield import Shield, make_shield_fn
+from tasrl_jax.tasrl.networks import SafetyNetworks, SafetyParams
+from tasrl_jax.tasrl.trainer import LEARNER as SAFETY_LEARNER
+from tasrl_jax.tasrl.trainer import make_safety_trainer
+
+EVAL_FILE = "eval.json"  # in a stage folder, written when the stage finished
+
+
+@dataclasses.dataclass(frozen=True)
+class RunLayout:
+    """The paths of one run folder (runs/<env>/ by default)."""
+
+    root: Path
+
+    def __init__(self, root):
+        object.__setattr__(self, "root", Path(root))
+
+    def stage(self, name: str) -> Path:
+        """The folder of a training stage ("task", "adversary", "safety") or a baseline ("lr", ...)."""
+        return self.root / name
+
+    task = property(lambda self: self.stage("task"))
+    adversary = property(lambda self: self.stage("adversary"))
+    safety = property(lambda self: self.stage("safety"))
+    threshold_file = property(lambda self: self.root / "threshold.json")
+    threshold_values = property(lambda self: self.root / "threshold_values.npz")
+    threshold_hist = property(lambda self: self.root / "threshold_hist.png")
+    sensitivity_file = property(lambda self: self.root / "threshold_sensitivity.json")
+    sensitivity_plot = property(lambda self: self.root / "threshold_sensitivity.png")
+    summary_file = property(lambda self: self.root / "summary.json")
+
+    def finished(self, stage: str) -> bool:
+        """A stage whose run completed (it writes eval.json last; the threshold stage threshold.json)."""
+        if stage == "threshold":
+            return self.threshold_file.exists()
+        return (self.stage(stage) / EVAL_FILE).exists()
+
+
+def load_run_config(run_dir: str | Path) -> tuple[dict, Config]:
+    """(the raw config.json, the Config rebuilt from it) of a run folder."""
+    saved = ckpt.load_config_dict(run_dir)
+    if not isinstance(saved, dict) or "config" not in saved:
+        raise ckpt.CheckpointError(f"{Path(run_dir) / ckpt.CONFIG_FILE} is not a run config (no 'config' key)")
+    try:
+        return saved, config_from_json_dict(saved["config"])
+    except ValueError as error:
+        raise ckpt.CheckpointError(f"{Path(run_dir) / ckpt.CONFIG_FILE}: {error}") from None
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Policy:
+    """A trained policy and its critic, rebuilt from `path`.
+
+    apply_fn(params, obs, key|None) -> action and critic_fn(params, obs, action) -> (B,) are pure;
+    params is the pytree of one seed; config is the run's full Config and section_config its learner
+    section (e.g. config.task); iteration / env_steps say when the checkpoint was taken.
+    """
+
+    apply_fn: Callable
+    critic_fn: Callable | None
+    params: Any
+    config: Any
+    section_config: Any
+    learner: str
+    stage: str
+    env_name: str
+    path: Path
+    seed_index: int
+    iteration: int
+    env_steps: int
+    action_low: tuple
+    action_high: tuple
+    networks: Any = None  # the learner's network definition (SACNetworks for SAC), for reuse
+
+    def __post_init__(self):
+        object.__setattr__(self, "_act", jax.jit(self.apply_fn))
+        if self.critic_fn is not None:
+            object.__setattr__(self, "_critic", jax.jit(self.critic_fn))
+
+    def __call__(self, obs, key=None):
+        return self._act(self.params, obs, key)
+
+    def critic(self, obs, action):
+        if self.critic_fn is None:
+            raise AttributeError(f"the {self.learner}/{self.stage} policy at {self.path} has no critic")
+        return self._critic(self.params, obs, action)
+
+
+def _load_sac(path: Path, saved: dict, seed_index: int, step: int | None) -> Policy:
+    _, config = load_run_config(path)
+    section = saved.get("section")
+    if section not in ("task", "adversary"):
+        raise ckpt.CheckpointError(f"{path / ckpt.CONFIG_FILE}: unknown SAC section {section!r}")
+    if not 0 <= seed_index < config.num_seeds:
+        raise IndexError(f"seed_index {seed_index} out of range: {path} holds {config.num_seeds} seed(s)")
+    env = envs_mjx.make(config.env)
+    sac_config = getattr(config, section)
+    networks = make_sac_networks(
+        sac_config, env.observation_size, env.action_size, env.action_low, env.action_high,
+        observation_scale=getattr(env, "observation_scale", None),
+    )
+    # Shapes only (eval_shape runs no computation): the values come from the checkpoint.
+    one = jax.eval_shape(lambda key: SACParams(*networks.init(key)), jax.random.PRNGKey(0))
+    stacked = jax.tree.map(lambda x: jax.ShapeDtypeStruct((config.num_seeds,) + x.shape, x.dtype), one)
+    params = ckpt.restore_checkpoint(path, {"params": stacked}, step=step)["params"]
+    params = jax.tree.map(lambda x: jnp.asarray(x[seed_index]), params)
+    meta = ckpt.read_meta(path, step)
+    return sac_policy(networks, params, config, sac_config, "sac", saved.get("stage", section), path, seed_index, meta)
+
+
+def sac_policy(networks, params, config, section_config, learner: str, stage: str, path: Path, seed_index: int,
+               meta: dict) -> Policy:
+    """A Policy around SAC networks and one seed's SACParams (SAC stages and the baselines' π)."""
+    return Policy(
+        apply_fn=make_inference_fn(networks),
+        critic_fn=make_critic_fn(networks),
+        params=params,
+        config=config,
+        section_config=section_config,
+        learner=learner,
+        stage=stage,
+        env_name=config.env,
+        path=path,
+        seed_index=seed_index,
+        iteration=int(meta.get("iteration", meta["step"])),
+        env_steps=int(meta.get("env_steps", -1)),
+        action_low=networks.action_low,
+        action_high=networks.action_high,
+        networks=networks,
+    )
+
+
+def load_policy(stage_dir: str | Path, seed_index: int | None = None, step: int | None = None) -> Policy:
+    """The policy trained into `stage_dir` (e.g. runs/nav1/task), from its latest checkpoint or `step`.
+
+    seed_index None: the seed the stage selected (eval.json "selected_seed", see SACConfig.candidates),
+    else 0.
+
+    Raises FileNotFoundError for a missing folder and CheckpointError for a folder without a usable
+    config.json or checkpoint; both name the path.
+    """
+    path = Path(stage_dir)
+    if not path.is_dir():
+        raise FileNotFoundError(f"no policy folder at {path}")
+    saved = ckpt.load_config_dict(path)
+    if not isinstance(saved, dict):
+        raise ckpt.CheckpointError(f"{path / ckpt.CONFIG_FILE} does not hold a run config")
+    learner = saved.get("learner")
+    if learner not in POLICY_LOADERS:
+        raise ckpt.CheckpointError(
+            f"{path / ckpt.CONFIG_FILE}: unknown learner {learner!r}; known: {', '.join(POLICY_LOADERS)}"
+        )
+    if seed_index is None:
+        seed_index = _selected_seed(path)
+    return POLICY_LOADERS[learner](path, saved, seed_index, step)
+
+
+def _selected_seed(path: Path) -> int:
+    evaluation = path / EVAL_FILE
+    if not evaluation.exists():
+        return 0
+    try:
+        return int(json.loads(evaluation.read_text()).get("selected_seed", 0))
+    except (ValueError, TypeError) as error:
+        raise ckpt.CheckpointError(f"{evaluation} is not valid JSON ({error})") from error
+
+
+class LoadedBaseline(NamedTuple):
+    trainer: BaselineTrainer
+    params: BaselineParams  # one seed's
+    meta: dict  # the checkpoint's meta.json (step, iteration, env_steps, evaluation)
+    algo: str
+    config: Any  # the run's Config
+
+
+def load_baseline(run_dir, seed_index: int = 0, step: int | None = None) -> LoadedBaseline:
+    """A baseline run folder (runs/<env>/<algo>) rebuilt from config.json and its latest checkpoint."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise FileNotFoundError(f"no baseline run folder {run_dir}")
+    saved, config = load_run_config(run_dir)
+    algo = saved.get("algo")
+    if saved.get("learner") != BASELINE_LEARNER or algo not in BASELINE_ALGORITHMS:
+        raise ckpt.CheckpointError(f"{run_dir / ckpt.CONFIG_FILE} is not a baseline run (learner "
+                                   f"{saved.get('learner')!r}, algo {algo!r})")
+    if not 0 <= seed_index < config.num_seeds:
+        raise IndexError(f"seed_index {seed_index} out of range: {run_dir} holds {config.num_seeds} seed(s)")
+    trainer = make_baseline_trainer(config, algo)
+    # Shapes only (eval_shape computes nothing); the values come from the checkpoint.
+    one = jax.eval_shape(lambda key: params_of_state(trainer.init_training_state(key)), jax.random.PRNGKey(0))
+    stacked = jax.tree.map(lambda x: jax.ShapeDtypeStruct((config.num_seeds,) + x.shape, x.dtype), one)
+    params = ckpt.restore_checkpoint(run_dir, {"params": stacked}, step=step)["params"]
+    params = jax.tree.map(lambda x: jnp.asarray(x[seed_index]), params)
+    return LoadedBaseline(trainer, params, ckpt.read_meta(run_dir, step), algo, config)
+
+
+def _load_baseline_policy(path: Path, saved: dict, seed_index: int, step: int | None) -> Policy:
+    """π of a baseline run as a Policy (critic = min of the task critics)."""
+    trainer, params, meta, algo, config = load_baseline(path, seed_index, step)
+    params = SACParams(policy=params.policy, critic=params.critic)
+    return sac_policy(trainer.networks, params, config, config.task, BASELINE_LEARNER, algo, path, seed_index, meta)
+
+
+# learner name (config.json "learner") -> loader(path, saved_config_json, seed_index, step) -> Policy
+POLICY_LOADERS: dict[str, Callable[..., Policy]] = {"sac": _load_sac, BASELINE_LEARNER: _load_baseline_policy}
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class SafetyPolicy:
+    """A trained π_safe (with Q_est and the VAE) rebuilt from a safety/ folder.
+
+    `policy(obs, key)` samples a ~ π_safe(s); with key=None it returns the mean action.
+    """
+
+    networks: SafetyNetworks
+    params: SafetyParams
+    config: Any
+    path: Path
+    iteration: int
+    evaluation: dict
+
+    def __call__(self, obs, key=None):
+        obs = jnp.asarray(obs, jnp.float32)
+        if key is None:
+            return self.networks.mode(self.params.policy, obs)
+        return self.networks.sample(self.params.policy, obs, key)[0]
+
+
+def load_safety(path, seed_index: int = 0, which: str = "best") -> SafetyPolicy:
+    """Rebuild π_safe from a safety/ folder (`which`: "best" evaluated model or the last "params")."""
+    path = Path(path)
+    if not (path / ckpt.CONFIG_FILE).exists():
+        raise FileNotFoundError(f"no trained safety policy at {path} (missing {ckpt.CONFIG_FILE})")
+    saved = ckpt.load_config_dict(path)
+    if saved.get("learner") != SAFETY_LEARNER:
+        raise ckpt.CheckpointError(f"{path} holds a {saved.get('learner')!r} run, not a TAS-RL safety policy")
+    config = config_from_json_dict(saved["config"])
+    trainer = make_safety_trainer(config)
+    abstract = jax.eval_shape(trainer.networks.init, jax.random.PRNGKey(0))
+    params = ckpt.restore_checkpoint(path, {which: abstract})[which]
+    meta = ckpt.read_meta(path)
+    return SafetyPolicy(networks=trainer.networks, params=params, config=config, path=path,
+                        iteration=int(meta["iteration"]), evaluation=meta.get("best_evaluation") or {})
+
+
+def read_threshold(run_dir) -> dict:
+    """The threshold.json of a run folder (written by the threshold tool)."""
+    path = RunLayout(run_dir).threshold_file
+    if not path.exists():
+        raise FileNotFoundError(
+            f"no {path.name} in {run_dir}: run `python train.py --stage threshold` (or pass threshold=)"
+        )
+    try:
+        data = json.loads(path.read_text())
+        float(data["threshold"])
+    except (ValueError, KeyError, TypeError) as error:
+        raise ValueError(f"{path} is not a valid threshold file ({error})") from error
+    return data
+
+
+def load_shield(run_dir, threshold: float | None = None, seed_index: int = 0) -> Shield:
+    """Rebuild the shield of a run folder holding adversary/ and safety/ (and threshold.json unless
+    `threshold` is given, which overrides it)."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise FileNotFoundError(f"run folder not found: {run_dir}")
+    layout = RunLayout(run_dir)
+    adversary = load_policy(layout.adversary)
+    safety = load_safety(layout.safety, seed_index=seed_index)
+    if threshold is None:
+        threshold, source = float(read_threshold(run_dir)["threshold"]), str(layout.threshold_file)
+    else:
+        threshold, source = float(threshold), "override"
+    adversary_networks = adversary.networks
+    act_fn = make_shield_fn(safety.networks, adversary_networks)
+    params = {"safety": safety.params.policy, "adversary": adversary.params}
+    return Shield(act_fn=act_fn, params=params, threshold=threshold, run_dir=run_dir, threshold_source=source,
+                  safe_action=safety.config.safety.safe_action)
