@@ -15,12 +15,13 @@ the same tables.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
 import envs_mjx
 from tasrl_jax import compilation_cache, distributed
-from tasrl_jax.agents import load_agent
+from tasrl_jax.agents import AGENT_RUN_DIRS, available_agents, load_agent
 from tasrl_jax.checkpoint import CheckpointError
 from tasrl_jax.config import SAFE_ACTIONS
 from tasrl_jax.perturb import MODES
@@ -84,6 +85,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         for env_name in envs:
             if args.sweep:
+                if args.algos is None and args.sweep != "threshold":
+                    _check_not_narrower(env_name, args.sweep, Path(args.out), Path(args.runs) / env_name)
                 result = run_sweep(args.sweep, env_name, args.runs, args.algos, args.modes, args.rates,
                                    args.factors, args.thresholds, places, args.episodes, args.seed, mesh=mesh,
                                    all_seeds=args.all_seeds, safe_action=args.safe_action)
@@ -99,6 +102,28 @@ def main(argv: list[str] | None = None) -> int:
         print(f"eval.py: error: {error}", file=sys.stderr)
         return 1
     return 0
+
+
+def _check_not_narrower(env_name: str, sweep: str, out: Path, env_dir: Path) -> None:
+    """Without --algos, refuse to replace saved results with a table that lacks an algorithm they had
+    (a stage missing from the run folder would silently drop its row); --algos names a new set."""
+    saved = out / env_name / f"{sweep}.json"
+    if not saved.exists():
+        return
+    try:
+        before = set(json.loads(saved.read_text()).get("algos", {}))
+    except (ValueError, AttributeError):
+        return  # not a results file of ours: write_results replaces it
+    missing = sorted(before - set(available_agents(env_dir)))
+    if missing:
+        layout = RunLayout(env_dir)
+        lacking = {algo: [d for d in AGENT_RUN_DIRS[algo] if not layout.stage(d).is_dir()] for algo in missing
+                   if algo in AGENT_RUN_DIRS}
+        detail = "; ".join(f"{algo} needs {', '.join(str(layout.stage(d)) for d in dirs)}"
+                           for algo, dirs in lacking.items() if dirs)
+        raise ValueError(f"{saved} has {', '.join(missing)}, which {env_dir} can no longer evaluate"
+                         + (f" ({detail})" if detail else "") + "; pass --algos to write a table of the algorithms "
+                         "given, or --out another folder")
 
 
 def _render_cases(env_name: str, args):

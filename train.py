@@ -31,9 +31,10 @@ import yaml
 import envs_mjx
 from tasrl_jax import ahead, compilation_cache, distributed, summary, threshold
 from tasrl_jax.baselines import run_baseline
-from tasrl_jax.checkpoint import CheckpointError, latest_step
+from tasrl_jax.checkpoint import CheckpointError, latest_step, load_config_dict
 from tasrl_jax.config import BASELINE_ALGORITHMS, CONFIG_DIR, Config, ConfigError, config_to_dict, load_config
-from tasrl_jax.driver import NonFiniteError, ResumeError
+from tasrl_jax.driver import (REPORTING_KEYS, ConfigChangedError, Interrupted, NonFiniteError, ResumeError,
+                              config_differences)
 from tasrl_jax.runs import RunLayout, load_policy, read_threshold
 from tasrl_jax.sac import run_sac
 from tasrl_jax.sac.train import ahead_builders as sac_builders
@@ -50,17 +51,18 @@ def _sac_config(config: Config, stage: str) -> Config:
 
 
 def _sac_stage(stage: str):
-    def run(config: Config, layout: RunLayout, resume: bool, mesh=None):
-        return run_sac(_sac_config(config, stage), stage, layout.stage(stage), resume=resume, mesh=mesh)
+    def run(config: Config, layout: RunLayout, resume: bool, mesh=None, force_config: bool = False):
+        return run_sac(_sac_config(config, stage), stage, layout.stage(stage), resume=resume, mesh=mesh,
+                       force_config=force_config)
 
     return run
 
 
-def _threshold_stage(config: Config, layout: RunLayout, resume: bool, mesh=None):
+def _threshold_stage(config: Config, layout: RunLayout, resume: bool, mesh=None, force_config: bool = False):
     return threshold.run_threshold(layout.root, config.safety.beta, config.safety.eta, seed=config.seed, mesh=mesh)
 
 
-def _safety_stage(config: Config, layout: RunLayout, resume: bool, mesh=None):
+def _safety_stage(config: Config, layout: RunLayout, resume: bool, mesh=None, force_config: bool = False):
     """π_safe against the trained π_task and π_adv, evaluated (and best-kept) at the run's T_shield:
     threshold.json's if the threshold stage ran, else safety.eval_threshold."""
     if layout.threshold_file.exists():
@@ -68,7 +70,35 @@ def _safety_stage(config: Config, layout: RunLayout, resume: bool, mesh=None):
     else:
         t_shield, source = float(config.safety.eval_threshold), "config safety.eval_threshold"
     task, adversary = load_policy(layout.task), load_policy(layout.adversary)
-    return run_safety(config, layout.safety, task, adversary, t_shield, source, resume=resume, mesh=mesh)
+    return run_safety(config, layout.safety, task, adversary, t_shield, source, resume=resume, mesh=mesh,
+                      force_config=force_config)
+
+
+def stage_config(config: Config, stage: str) -> tuple[Config, tuple[str, ...]]:
+    """(the config a stage trains with, as its config.json records it; the sections it depends on)."""
+    if stage in ("task", "adversary"):
+        return dataclasses.replace(_sac_config(config, stage), num_envs=config.envs_of(stage)), (stage,)
+    if stage in BASELINE_ALGORITHMS:
+        return dataclasses.replace(config, num_envs=config.envs_of("task")), ("task", "baselines")
+    return config, (stage,)
+
+
+def check_reuse(config: Config, layout: RunLayout, stage: str, force_config: bool) -> None:
+    """Refuse to reuse a finished stage whose config.json differs from `config` in what the stage computed
+    (ConfigChangedError listing the keys), unless force_config (then say so). The threshold stage
+    records no config of its own: its inputs are the stages before it."""
+    if stage == "threshold":
+        return
+    effective, sections = stage_config(config, stage)
+    differences = config_differences(load_config_dict(layout.stage(stage)), effective, sections, REPORTING_KEYS)
+    if not differences:
+        return
+    if not force_config:
+        raise ConfigChangedError(
+            f"{layout.stage(stage)} was trained with another config: {'; '.join(differences)}; train into a fresh "
+            "--out, or pass --force-config to reuse the finished stage as it is")
+    print(f"[{config.env}/{stage}] reusing the finished stage despite a changed config (--force-config): "
+          + "; ".join(differences))
 
 
 def _ahead_plan(config: Config, layout: RunLayout):
@@ -88,7 +118,8 @@ def _ahead_plan(config: Config, layout: RunLayout):
     return {stage: builders for stage, builders in plan.items() if stage not in done}
 
 
-def _all_stages(config: Config, layout: RunLayout, resume: bool, mesh=None, ahead_workers: int | None = None):
+def _all_stages(config: Config, layout: RunLayout, resume: bool, mesh=None, force_config: bool = False,
+                ahead_workers: int | None = None):
     """The whole pipeline; a finished stage's folder is reused, an interrupted one resumed. On one
     device the later stages' programs compile in background threads meanwhile (tasrl_jax.ahead)."""
     start = time.perf_counter()
@@ -102,11 +133,12 @@ def _all_stages(config: Config, layout: RunLayout, resume: bool, mesh=None, ahea
     try:
         for stage in PIPELINE:
             if layout.finished(stage):
+                check_reuse(config, layout, stage, force_config)
                 print(f"[{config.env}/{stage}] reusing the finished stage in {layout.root}")
                 continue
             partial = stage != "threshold" and latest_step(layout.stage(stage)) is not None
             wait(stage)
-            STAGES[stage](config, layout, resume or partial, mesh=mesh)
+            STAGES[stage](config, layout, resume or partial, mesh=mesh, force_config=force_config)
             distributed.barrier(f"train.py {stage} done")  # the next stage reads what process 0 wrote
         if not layout.sensitivity_file.exists():
             wait("sensitivity")
@@ -133,22 +165,24 @@ DEFAULT_STAGE = "all"
 
 
 def _baseline(algo: str):
-    def run(config: Config, layout: RunLayout, resume: bool, mesh=None):
-        return run_baseline(config, algo, layout.stage(algo), resume=resume, mesh=mesh)
+    def run(config: Config, layout: RunLayout, resume: bool, mesh=None, force_config: bool = False):
+        return run_baseline(config, algo, layout.stage(algo), resume=resume, mesh=mesh, force_config=force_config)
 
     return run
 
 
-def _all_algos(config: Config, layout: RunLayout, resume: bool, mesh=None):
+def _all_algos(config: Config, layout: RunLayout, resume: bool, mesh=None, force_config: bool = False):
     """SAC and every baseline; a finished run folder is reused, an interrupted one resumed."""
     for algo, run in ALGOS.items():
         if algo == "all":
             continue
         folder = "task" if algo == "sac" else algo
         if layout.finished(folder):
+            check_reuse(config, layout, folder, force_config)
             print(f"[{config.env}/{algo}] reusing the finished run in {layout.stage(folder)}")
             continue
-        run(config, layout, resume or latest_step(layout.stage(folder)) is not None, mesh=mesh)
+        run(config, layout, resume or latest_step(layout.stage(folder)) is not None, mesh=mesh,
+            force_config=force_config)
 
 
 # --algo: "tasrl" runs --stage; the others are the paper's baselines; "sac" is π_task alone (task/).
@@ -188,6 +222,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--resume", action="store_true",
                         help="continue a stage from its folder's last checkpoint (the config must match the "
                              "saved one except num_iterations and the eval / checkpoint cadence)")
+    parser.add_argument("--force-config", action="store_true",
+                        help="resume, or reuse a finished stage, even where the config differs from the one it "
+                             "was trained with (without it that is refused, with the differing keys listed)")
     parser.add_argument(
         "--set", action="append", default=[], metavar="KEY=VALUE",
         help="config override, dotted and repeatable: --set task.lr=1e-4 --set num_envs=512",
@@ -200,6 +237,9 @@ def resolve_config(args) -> Config:
     """The config the arguments describe: the YAML (--config, else configs/<env>.yaml, else the built-in
     defaults for a registered env without one), then --set, then the shorthands."""
     overrides = list(args.set)
+    for text in overrides:
+        if text.split("=", 1)[0].strip() == "env":
+            raise ConfigError("env", f"choose the env with --env, not --set {text} (a run folder holds one env)")
     for flag, key in ((args.num_envs, "num_envs"), (args.seeds, "num_seeds"), (args.seed, "seed")):
         if flag is not None:
             overrides.append(f"{key}={flag}")
@@ -231,14 +271,19 @@ def main(argv: list[str] | None = None) -> int:
     layout = RunLayout(args.out or Path("runs") / config.env)
     try:
         if args.algo == DEFAULT_ALGO and args.stage == "all":
-            _all_stages(config, layout, args.resume, mesh=mesh, ahead_workers=args.compile_ahead)
+            _all_stages(config, layout, args.resume, mesh=mesh, force_config=args.force_config,
+                        ahead_workers=args.compile_ahead)
         elif args.algo == DEFAULT_ALGO:
-            STAGES[args.stage](config, layout, args.resume, mesh=mesh)
+            STAGES[args.stage](config, layout, args.resume, mesh=mesh, force_config=args.force_config)
         else:
-            ALGOS[args.algo](config, layout, args.resume, mesh=mesh)
-    except (NonFiniteError, CheckpointError, FileExistsError, FileNotFoundError, ResumeError, ValueError) as error:
+            ALGOS[args.algo](config, layout, args.resume, mesh=mesh, force_config=args.force_config)
+    except (NonFiniteError, CheckpointError, FileExistsError, FileNotFoundError, ResumeError, ConfigChangedError,
+            ValueError) as error:
         print(f"train.py: error: {error}", file=sys.stderr)
         return 1
+    except Interrupted as stopped:
+        print(f"train.py: {stopped}", file=sys.stderr)
+        return 130
     return 0
 
 

@@ -1,15 +1,18 @@
-"""The pieces of the Python loop around a jitted trainer that every learner shares.
+"""The one training driver: the Python loop around a jitted trainer, and the pieces every stage shares.
 
 A trainer (tasrl_jax.sac.trainer.SACTrainer and its baselines, tasrl_jax.tasrl.trainer.SafetyTrainer)
-is pure: `init(key)`, `run(runner, n)`, `evaluate(...)`. The stage drivers (`run_sac`, `run_safety`)
-call them in chunks and do the I/O around them with what is here: the keys of each seed, where seeds
-live on several devices (`RunnerLayout`), compiled programs cached per process (`compiled`), the
-resume check against the saved config, and the NaN / inf stop.
+is pure: `init(...)`, `run(runner, n)`, `evaluate(...)`. `StageLoop` calls it in chunks and does the I/O
+around it: resume, NaN stop, evaluation cadence, best-keeping, atomic checkpoints, metrics, progress.
+Beside it: the keys of each seed, where seeds live on several devices (`RunnerLayout`), compiled
+programs cached per process (`compiled`) and the resume check against the saved config.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import signal
+import threading
 import time
 from functools import partial
 from pathlib import Path
@@ -21,10 +24,15 @@ import numpy as np
 from tasrl_jax import checkpoint as ckpt
 from tasrl_jax import distributed
 from tasrl_jax.config import Config, config_to_dict
+from tasrl_jax.progress import MetricsWriter
 
+EVAL_FILE = "eval.json"  # in a stage folder: the closing evaluation, written last (the stage finished)
 # Config fields of a learner section that may change when a run is resumed (they do not change what
 # is computed so far).
 RESUMABLE_CHANGES = ("num_iterations", "checkpoint_every", "eval_every", "eval_episodes")
+# Fields that change how a finished stage was reported, not what it computed: a finished stage is reused
+# with other values of these without a word.
+REPORTING_KEYS = ("log_every", "checkpoint_every", "eval_every", "eval_episodes")
 
 
 class ResumeError(ValueError):
@@ -33,6 +41,37 @@ class ResumeError(ValueError):
 
 class NonFiniteError(FloatingPointError):
     """A loss or parameter became NaN or inf; the message names the iteration and the quantity."""
+
+
+class Interrupted(Exception):
+    """SIGTERM or SIGINT stopped a stage at a chunk boundary, after a checkpoint; the message says how
+    to resume."""
+
+
+@contextlib.contextmanager
+def stop_requests():
+    """A list that SIGTERM / SIGINT append their signal's name to while the block runs (the main
+    thread only; elsewhere the signals keep their handlers): the loop stops at the next chunk boundary
+    instead of dying mid-chunk with nothing saved. A second Ctrl-C stops at once."""
+    requests: list[str] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield requests
+        return
+    handled = (signal.SIGTERM, signal.SIGINT)
+    previous = {number: signal.getsignal(number) for number in handled}
+
+    def request(number, _frame):
+        if requests and number == signal.SIGINT:
+            raise KeyboardInterrupt  # a second Ctrl-C: stop now, the last checkpoint stays
+        requests.append(signal.Signals(number).name)
+
+    for number in handled:
+        signal.signal(number, request)
+    try:
+        yield requests
+    finally:
+        for number, handler in previous.items():
+            signal.signal(number, handler)
 
 
 def seed_keys(config: Config) -> tuple[jax.Array, jax.Array]:
@@ -141,6 +180,23 @@ def chunk_lengths(num_iterations: int, log_every: int) -> list[int]:
     return sorted({min(log_every, num_iterations), num_iterations % log_every} - {0})
 
 
+class ConfigChangedError(ValueError):
+    """A finished stage would be reused with a config that differs from the one it was trained with."""
+
+
+def config_differences(saved: dict, config: Config, sections: tuple[str, ...], allowed=()) -> list[str]:
+    """'key: old -> new' for every shared key (env, num_envs, seed, num_seeds) and every key of
+    `sections` (except `allowed`) where the saved config.json's config and `config` differ."""
+    old, new = saved.get("config", {}), config_to_dict(config)
+    differences = [f"{key}: {old.get(key)!r} -> {new[key]!r}"
+                   for key in ("env", "num_envs", "seed", "num_seeds") if old.get(key) != new[key]]
+    for name in sections:
+        for key, value in new[name].items():
+            if key not in allowed and old.get(name, {}).get(key) != value:
+                differences.append(f"{name}.{key}: {old.get(name, {}).get(key)!r} -> {value!r}")
+    return differences
+
+
 def check_resume_config(saved: dict, config: Config, stage: str, run_dir: Path, learner: str,
                         sections: tuple[str, ...]) -> None:
     """ResumeError unless `saved` (config.json) is a `learner`/`stage` run whose config agrees with
@@ -149,20 +205,12 @@ def check_resume_config(saved: dict, config: Config, stage: str, run_dir: Path, 
         raise ckpt.CheckpointError(
             f"{run_dir} holds a {saved.get('learner')!r}/{saved.get('stage')!r} run, not {learner!r}/{stage!r}"
         )
-    old = saved["config"]
-    new = config_to_dict(config)
-    differences = []
-    for key in ("env", "num_envs", "seed", "num_seeds"):
-        if old.get(key) != new[key]:
-            differences.append(f"{key}: {old.get(key)!r} -> {new[key]!r}")
-    for name in sections:
-        for key, value in new[name].items():
-            if key not in RESUMABLE_CHANGES and old.get(name, {}).get(key) != value:
-                differences.append(f"{name}.{key}: {old.get(name, {}).get(key)!r} -> {value!r}")
+    differences = config_differences(saved, config, sections, RESUMABLE_CHANGES)
     if differences:
         raise ResumeError(
             f"cannot resume {run_dir}: the config differs from the saved one in {'; '.join(differences)} "
-            f"(only {', '.join(sections[0] + '.' + k for k in RESUMABLE_CHANGES)} may change)"
+            f"(only {', '.join(sections[0] + '.' + k for k in RESUMABLE_CHANGES)} may change; train into a "
+            f"fresh --out, or pass --force-config to resume with the saved config's values replaced)"
         )
 
 
@@ -194,3 +242,156 @@ def first_seed(values) -> int:
 
 def fmt_list(values) -> str:
     return "/".join(f"{v:.2f}" for v in values)
+
+
+@dataclasses.dataclass(frozen=True)
+class Cadence:
+    """How a stage's iterations are chunked, evaluated and checkpointed (the learner section's keys)."""
+
+    num_iterations: int
+    log_every: int
+    eval_every: int
+    checkpoint_every: int
+
+    def due_eval(self, iteration: int) -> bool:
+        return iteration == self.num_iterations or bool(self.eval_every and iteration % self.eval_every == 0)
+
+    def due_checkpoint(self, iteration: int) -> bool:
+        return iteration == self.num_iterations or bool(
+            self.checkpoint_every and iteration % self.checkpoint_every == 0)
+
+
+class StageLoop:
+    """The chunked Python loop around a pure trainer, written once for every stage.
+
+    It resumes or starts (refusing a folder that holds checkpoints unless resuming, and a resume whose
+    config differs where it matters), writes config.json, runs `log_every` iterations per jitted chunk,
+    stops at the first NaN / inf loss or parameter (the last good checkpoint kept), evaluates on the
+    cadence, keeps the best evaluated parameters when the stage ranks evaluations, writes metrics.csv /
+    metrics.jsonl and a progress line per chunk, and checkpoints atomically. A stage fills in the hooks
+    below (tasrl_jax.sac.train.SACStage, tasrl_jax.tasrl.train.SafetyStage); `run()` is the loop.
+
+    Metrics of a chunk lead with a seed axis: (seeds, n) per key.
+    """
+
+    def __init__(self, label: str, run_dir: Path, record: dict, config: Config, cadence: Cadence,
+                 loss_keys: tuple[str, ...], finite_keys: tuple[str, ...] = (), resume_sections: tuple[str, ...] = (),
+                 log: Callable[[str], None] = print):
+        self.label, self.run_dir, self.record, self.config, self.cadence = label, Path(run_dir), record, config, cadence
+        self.loss_keys, self.finite_keys, self.resume_sections = loss_keys, finite_keys, resume_sections
+        self.log = log if distributed.is_primary() else (lambda _line: None)  # one line per run, not per process
+
+    # --- hooks ------------------------------------------------------------------------------------
+    def fresh(self) -> Any:
+        """A new runner."""
+        raise NotImplementedError
+
+    def restore(self) -> tuple[Any, Any, dict | None]:
+        """(runner, best params, best evaluation) from the folder's latest checkpoint."""
+        raise NotImplementedError
+
+    def chunk(self, runner: Any, n: int) -> tuple[Any, dict]:
+        """n iterations: (runner, metrics (seeds, n) per key, on the host)."""
+        raise NotImplementedError
+
+    def iteration(self, runner: Any) -> int:
+        raise NotImplementedError
+
+    def evaluate(self, runner: Any, iteration: int) -> dict:
+        raise NotImplementedError
+
+    def rank(self, evaluation: dict) -> tuple | None:
+        """Lower is better; None (the default): the stage keeps no best model."""
+        return None
+
+    def params(self, runner: Any) -> Any:
+        """What best-keeping keeps of a runner."""
+        raise NotImplementedError
+
+    def rows(self, metrics: dict, iteration: int, runner: Any, seconds: float, n: int,
+             evaluation: dict | None) -> list[dict]:
+        raise NotImplementedError
+
+    def progress(self, rows: list[dict], iteration: int, evaluation: dict | None) -> str:
+        raise NotImplementedError
+
+    def checkpoint(self, runner: Any, iteration: int, evaluation: dict | None, best: Any,
+                   best_evaluation: dict | None) -> tuple[dict, dict]:
+        """(items, metadata) of the checkpoint at `iteration`."""
+        raise NotImplementedError
+
+    def start_line(self) -> str:
+        raise NotImplementedError
+
+    def finish(self, runner: Any, iteration: int, evaluation: dict | None, best: Any,
+               best_evaluation: dict | None, wall: float) -> Any:
+        """Write eval.json (a finished run), log the closing line, return the stage's result."""
+        raise NotImplementedError
+
+    # --- the loop ---------------------------------------------------------------------------------
+    def run(self, resume: bool = False, stop_after: int | None = None, force_config: bool = False) -> Any:
+        """Train to the config's num_iterations (or `stop_after` in total, without the closing
+        evaluation: what an interrupted run leaves). force_config: resume even where the config differs
+        from the saved one (the new values apply from here on)."""
+        start = time.perf_counter()
+        run_dir = self.run_dir
+        if resume:
+            step = ckpt.latest_step(run_dir)
+            if step is None:
+                raise ckpt.CheckpointError(f"nothing to resume: no complete checkpoint in {run_dir / ckpt.CHECKPOINTS}")
+            saved = ckpt.load_config_dict(run_dir)
+            if force_config:
+                differences = config_differences(saved, self.config, self.resume_sections, RESUMABLE_CHANGES)
+                if differences:
+                    self.log(f"[{self.label}] resuming with a changed config (--force-config): {'; '.join(differences)}")
+            else:
+                check_resume_config(saved, self.config, self.record["stage"], run_dir, self.record["learner"],
+                                    self.resume_sections)
+            runner, best, best_evaluation = self.restore()
+            self.log(f"[{self.label}] resumed from {ckpt.checkpoint_dir(run_dir, step)} (iteration {step})")
+        else:
+            if ckpt.latest_step(run_dir) is not None:
+                raise FileExistsError(
+                    f"{run_dir} already holds checkpoints; pass --resume to continue it or choose another --out")
+            runner, best, best_evaluation = self.fresh(), None, None
+        ckpt.save_config(run_dir, self.record)
+        iteration = self.iteration(runner)
+        writer = MetricsWriter(run_dir, resume_from=iteration if resume else None)
+        total = self.cadence.num_iterations
+        target = total if stop_after is None else min(total, stop_after)
+        if iteration == 0:
+            self.log(self.start_line())
+        with stop_requests() as requests:
+            iteration, runner, evaluation, best, best_evaluation = self._loop(
+                runner, iteration, target, best, best_evaluation, writer, requests)
+        return self.finish(runner, iteration, evaluation, best, best_evaluation, time.perf_counter() - start)
+
+    def _loop(self, runner, iteration, target, best, best_evaluation, writer, requests):
+        run_dir, evaluation = self.run_dir, None
+        while iteration < target:
+            n = min(self.cadence.log_every, target - iteration)
+            chunk_start = time.perf_counter()
+            runner, metrics = self.chunk(runner, n)
+            seconds = time.perf_counter() - chunk_start
+            problem = first_non_finite(metrics, iteration, self.loss_keys, self.finite_keys)
+            if problem:
+                last = ckpt.latest_step(run_dir)
+                kept = (f"the last good checkpoint (iteration {last}) is kept" if last is not None
+                        else "no checkpoint was saved yet")
+                raise NonFiniteError(f"[{self.label}] {problem}; training stopped, {kept} in {run_dir}")
+            iteration += n
+            evaluation = self.evaluate(runner, iteration) if self.cadence.due_eval(iteration) else None
+            if evaluation is not None and self.rank(evaluation) is not None:
+                if best_evaluation is None or self.rank(evaluation) <= self.rank(best_evaluation):
+                    # A host copy: the runner's buffers are donated to the next chunk and freed.
+                    best, best_evaluation = distributed.fetch(self.params(runner)), dict(evaluation, iteration=iteration)
+            rows = self.rows(metrics, iteration, runner, seconds, n, evaluation)
+            writer.write(rows)
+            self.log(self.progress(rows, iteration, evaluation))
+            if self.cadence.due_checkpoint(iteration) or requests:
+                items, metadata = self.checkpoint(runner, iteration, evaluation, best, best_evaluation)
+                ckpt.save_checkpoint(run_dir, iteration, items, config=self.record, metadata=metadata)
+            if requests and iteration < target:
+                raise Interrupted(f"[{self.label}] {requests[0]} received: stopped after iteration {iteration}, "
+                                  f"checkpointed in {run_dir}; continue with the same command and --resume")
+        return iteration, runner, evaluation, best, best_evaluation

@@ -20,9 +20,11 @@ def run_baseline(
     log: Callable[[str], None] = print,
     env: envs_mjx.Env | None = None,
     mesh: Any = None,
+    force_config: bool = False,
 ) -> SACResult:
     """Train baseline `algo` into run_dir (usually runs/<env>/<algo>) with SAC's driver (run_sac):
     the same progress lines, metrics files, checkpoints, resume and NaN stop; seeds vmapped (and split
     over the devices of `mesh`, tasrl_jax.distributed, as run_sac does)."""
     trainer = make_baseline_trainer(config, algo, env=env)
-    return run_sac(config, algo, run_dir, resume=resume, stop_after=stop_after, log=log, trainer=trainer, mesh=mesh)
+    return run_sac(config, algo, run_dir, resume=resume, stop_after=stop_after, log=log, trainer=trainer, mesh=mesh,
+                   force_config=force_config)

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import time
 from functools import partial
 from pathlib import Path
 from typing import Any, Callable
@@ -24,11 +23,10 @@ import envs_mjx
 from tasrl_jax import ahead
 from tasrl_jax import checkpoint as ckpt
 from tasrl_jax import distributed
-from tasrl_jax.config import Config, SACConfig
-from tasrl_jax.driver import (NonFiniteError, RunnerLayout, check_resume_config, chunk_lengths, compiled,
-                              first_non_finite, first_seed, fmt_list, seed_keys)
-from tasrl_jax.progress import MetricsWriter, progress_line
-from tasrl_jax.sac.trainer import LOSS_KEYS, SAC_STAGES, Runner, SACTrainer, make_trainer
+from tasrl_jax.config import Config
+from tasrl_jax.driver import EVAL_FILE, Cadence, RunnerLayout, StageLoop, chunk_lengths, compiled, first_seed, fmt_list, seed_keys
+from tasrl_jax.progress import progress_line
+from tasrl_jax.sac.trainer import LOSS_KEYS, SAC_STAGES, SACTrainer, make_trainer
 
 
 @dataclasses.dataclass
@@ -41,6 +39,95 @@ class SACResult:
     compile_time_s: float
 
 
+class SACStage(StageLoop):
+    """A SAC trainer's seeds (vmapped; split over the devices of `layout`) in StageLoop's loop."""
+
+    def __init__(self, trainer: SACTrainer, config: Config, stage: str, run_dir: Path, layout, log):
+        self.trainer, self.layout, self.compile_times = trainer, layout, []
+        self.section = trainer.config
+        self.train_keys, self.eval_root = seed_keys(config)
+        if layout is not None:
+            self.train_keys = distributed.place(self.train_keys, layout.per_seed(self.train_keys))
+        self.params_fn = jax.vmap(trainer.params)
+        cfg = self.section
+        super().__init__(f"{config.env}/{stage}", run_dir, trainer.run_info(config, stage), config,
+                         Cadence(cfg.num_iterations, cfg.log_every, cfg.eval_every, cfg.checkpoint_every),
+                         trainer.loss_keys, trainer.finite_keys, trainer.resume_sections(stage) or (stage,), log)
+
+    def get(self, what, example, n=0):
+        fn, seconds = compiled(self.trainer, what, example, n, self.layout)
+        self.compile_times.append(seconds)
+        return fn
+
+    def fresh(self):
+        return self.get("init", self.train_keys)(self.train_keys)
+
+    def restore(self):
+        abstract = jax.eval_shape(jax.vmap(self.trainer.init), self.train_keys)
+        runner = ckpt.restore_checkpoint(self.run_dir, {"state": abstract})["state"]
+        layout = self.layout
+        return (jax.device_put(runner) if layout is None else distributed.place(runner, layout.runner(abstract)),
+                None, None)
+
+    def chunk(self, runner, n):
+        runner, metrics = self.get("chunk", runner, n)(runner)
+        return runner, distributed.fetch(metrics)
+
+    def iteration(self, runner) -> int:
+        return first_seed(runner.iteration)
+
+    def evaluate(self, runner, iteration):
+        keys = jax.random.split(jax.random.fold_in(self.eval_root, iteration), self.config.num_seeds)
+        if self.layout is not None:
+            keys = distributed.place(keys, self.layout.per_seed(keys))
+        params = self.params_fn(runner)
+        result = distributed.fetch(self.get("evaluate", (params, keys))(params, keys))
+        return {name: np.asarray(value).tolist() for name, value in result.items()}
+
+    def rows(self, metrics, iteration, runner, seconds, n, evaluation):
+        config = self.config
+        steps_per_second = config.num_seeds * config.num_envs * n / seconds
+        return _metric_rows(metrics, iteration, first_seed(runner.env_steps), steps_per_second, evaluation,
+                            config.num_seeds, self.loss_keys)
+
+    def progress(self, rows, iteration, evaluation):
+        return _progress(self.label, rows, iteration, self.cadence.num_iterations, evaluation)
+
+    def checkpoint(self, runner, iteration, evaluation, best, best_evaluation):
+        metadata = {"iteration": iteration, "env_steps": first_seed(runner.env_steps), "evaluation": evaluation}
+        return {"state": runner, "params": self.params_fn(runner)}, metadata
+
+    def start_line(self):
+        config, cfg = self.config, self.section
+        return (f"[{self.label}] {config.num_seeds} seed(s) x {config.num_envs} envs, {cfg.num_iterations} iterations "
+                f"x {cfg.updates_per_iteration} updates of batch {cfg.batch_size}; warm-up "
+                f"{self.trainer.warmup_iterations} iterations of random actions -> {self.run_dir}")
+
+    def finish(self, runner, iteration, evaluation, best, best_evaluation, wall):
+        cfg, total = self.section, self.cadence.num_iterations
+        env_steps = first_seed(runner.env_steps)
+        if iteration == total and evaluation is None:
+            evaluation = self.evaluate(runner, iteration)  # resumed at the very end: report anyway
+        if iteration == total:
+            ckpt.write_json_atomic(self.run_dir / EVAL_FILE, {
+                "iteration": iteration,
+                "env_steps": env_steps,
+                "episodes_per_seed": cfg.eval_episodes,
+                "policy": "deterministic (keys without prefix) and sampled (sampled_*)",
+                "selected_seed": select_seed(evaluation, cfg.objective),
+                **evaluation,
+            })
+            self.log(
+                f"[{self.label}] done: iteration {iteration}, {env_steps:,} env steps per seed; "
+                f"{cfg.eval_episodes} episodes per seed, deterministic: success "
+                f"{fmt_list(evaluation['success_rate'])}, violation {fmt_list(evaluation['violation_rate'])}; "
+                f"sampled: success {fmt_list(evaluation['sampled_success_rate'])}, violation "
+                f"{fmt_list(evaluation['sampled_violation_rate'])}; wall {wall:.1f} s"
+            )
+        return SACResult(run_dir=self.run_dir, iteration=iteration, env_steps=env_steps,
+                         evaluation=evaluation or {}, wall_time_s=wall, compile_time_s=sum(self.compile_times))
+
+
 def run_sac(
     config: Config,
     stage: str,
@@ -51,6 +138,7 @@ def run_sac(
     env: envs_mjx.Env | None = None,
     trainer: SACTrainer | None = None,
     mesh: Any = None,
+    force_config: bool = False,
 ) -> SACResult:
     """Train SAC stage `stage` ("task" / "adversary") of `config` into run_dir (usually runs/<env>/<stage>).
 
@@ -62,6 +150,7 @@ def run_sac(
     config.json records and which sections a resume must match); default make_trainer(config, section).
     mesh: a tasrl_jax.distributed mesh of several devices; the seeds or, if they do not divide evenly,
     the envs are split over it (RunnerLayout). Checkpoints are host copies, loadable on any device count.
+    force_config: resume even where the config differs from the saved one (StageLoop.run).
     """
     if trainer is None:
         if stage not in SAC_STAGES:
@@ -70,138 +159,11 @@ def run_sac(
     # The stage's own env count (SACConfig.num_envs) is the run's from here on: progress lines, the
     # device split and config.json all describe what the trainer steps.
     config = dataclasses.replace(config, num_envs=trainer.num_envs)
-    if not distributed.is_primary():
-        log = lambda _line: None  # one progress line per run, not per process
-    run_dir = Path(run_dir)
-    sac_config: SACConfig = trainer.config
-    run_info = trainer.run_info(config, stage)
-    label = f"{config.env}/{stage}"
-    start = time.perf_counter()
-
-    train_keys, eval_root = seed_keys(config)
-    compile_times: list[float] = []
-
-    # Several devices: split the seeds actually vmapped (train_keys), else the envs.
-    layout = RunnerLayout.choose(config, mesh, num_seeds=len(train_keys))
+    # Several devices: split the seeds vmapped, else the envs.
+    layout = RunnerLayout.choose(config, mesh, num_seeds=config.num_seeds)
     if layout is not None and layout.split == "envs":
         trainer = dataclasses.replace(trainer, mesh=layout.mesh)
-    if layout is not None:
-        train_keys = distributed.place(train_keys, layout.per_seed(train_keys))
-
-    def get(what, example, n=0):
-        fn, seconds = compiled(trainer, what, example, n, layout)
-        compile_times.append(seconds)
-        return fn
-
-    if resume:
-        step = ckpt.latest_step(run_dir)
-        if step is None:
-            raise ckpt.CheckpointError(f"nothing to resume: no complete checkpoint in {run_dir / ckpt.CHECKPOINTS}")
-        check_resume_config(ckpt.load_config_dict(run_dir), config, stage, run_dir, run_info["learner"],
-                            trainer.resume_sections(stage) or (stage,))
-        abstract = jax.eval_shape(jax.vmap(trainer.init), train_keys)
-        runner = ckpt.restore_checkpoint(run_dir, {"state": abstract})["state"]
-        runner = jax.device_put(runner) if layout is None else distributed.place(runner, layout.runner(abstract))
-        log(f"[{label}] resumed from {ckpt.checkpoint_dir(run_dir, step)} (iteration {step})")
-    else:
-        if ckpt.latest_step(run_dir) is not None:
-            raise FileExistsError(
-                f"{run_dir} already holds checkpoints; pass --resume to continue it or choose another --out"
-            )
-        runner = get("init", train_keys)(train_keys)
-    ckpt.save_config(run_dir, run_info)
-    iteration = first_seed(runner.iteration)
-    writer = MetricsWriter(run_dir, resume_from=iteration if resume else None)
-    params_fn = jax.vmap(trainer.params)
-
-    def evaluate(runner: Runner, at_iteration: int) -> dict:
-        keys = jax.random.split(jax.random.fold_in(eval_root, at_iteration), config.num_seeds)
-        if layout is not None:
-            keys = distributed.place(keys, layout.per_seed(keys))
-        params = params_fn(runner)
-        result = distributed.fetch(get("evaluate", (params, keys))(params, keys))
-        return {name: np.asarray(value).tolist() for name, value in result.items()}
-
-    def save(runner: Runner, at_iteration: int, evaluation: dict | None) -> None:
-        ckpt.save_checkpoint(
-            run_dir,
-            at_iteration,
-            {"state": runner, "params": params_fn(runner)},
-            config=run_info,
-            metadata={
-                "iteration": at_iteration,
-                "env_steps": first_seed(runner.env_steps),
-                "evaluation": evaluation,
-            },
-        )
-
-    total = sac_config.num_iterations
-    last_target = total if stop_after is None else min(total, stop_after)
-    evaluation: dict | None = None
-    if iteration == 0:
-        log(
-            f"[{label}] {config.num_seeds} seed(s) x {config.num_envs} envs, {total} iterations x "
-            f"{sac_config.updates_per_iteration} updates of batch {sac_config.batch_size}; "
-            f"warm-up {trainer.warmup_iterations} iterations of random actions -> {run_dir}"
-        )
-    while iteration < last_target:
-        n = min(sac_config.log_every, last_target - iteration)
-        fn = get("chunk", runner, n)
-        chunk_start = time.perf_counter()
-        runner, metrics = fn(runner)
-        metrics = distributed.fetch(metrics)
-        seconds = time.perf_counter() - chunk_start
-        problem = first_non_finite(metrics, iteration, trainer.loss_keys, trainer.finite_keys)
-        if problem:
-            last = ckpt.latest_step(run_dir)
-            kept = f"the last good checkpoint (iteration {last}) is kept" if last is not None else "no checkpoint was saved yet"
-            raise NonFiniteError(f"[{label}] {problem}; training stopped, {kept} in {run_dir}")
-        iteration += n
-        env_steps = first_seed(runner.env_steps)
-        steps_per_second = config.num_seeds * config.num_envs * n / seconds
-        due_eval = iteration == total or (sac_config.eval_every and iteration % sac_config.eval_every == 0)
-        evaluation = evaluate(runner, iteration) if due_eval else None
-        rows = _metric_rows(
-            metrics, iteration, env_steps, steps_per_second, evaluation, config.num_seeds, trainer.loss_keys
-        )
-        writer.write(rows)
-        log(_progress(label, rows, iteration, total, evaluation))
-        due_checkpoint = iteration == total or (
-            sac_config.checkpoint_every and iteration % sac_config.checkpoint_every == 0
-        )
-        if due_checkpoint:
-            save(runner, iteration, evaluation)
-
-    wall = time.perf_counter() - start
-    if iteration == total and evaluation is None:
-        evaluation = evaluate(runner, iteration)  # resumed at the very end: report anyway
-    if iteration == total:
-        ckpt.write_json_atomic(
-            run_dir / "eval.json",
-            {
-                "iteration": iteration,
-                "env_steps": first_seed(runner.env_steps),
-                "episodes_per_seed": sac_config.eval_episodes,
-                "policy": "deterministic (keys without prefix) and sampled (sampled_*)",
-                "selected_seed": select_seed(evaluation, sac_config.objective),
-                **evaluation,
-            },
-        )
-        log(
-            f"[{label}] done: iteration {iteration}, {first_seed(runner.env_steps):,} env steps per seed; "
-            f"{sac_config.eval_episodes} episodes per seed, deterministic: success "
-            f"{fmt_list(evaluation['success_rate'])}, violation {fmt_list(evaluation['violation_rate'])}; "
-            f"sampled: success {fmt_list(evaluation['sampled_success_rate'])}, violation "
-            f"{fmt_list(evaluation['sampled_violation_rate'])}; wall {wall:.1f} s"
-        )
-    return SACResult(
-        run_dir=run_dir,
-        iteration=iteration,
-        env_steps=first_seed(runner.env_steps),
-        evaluation=evaluation or {},
-        wall_time_s=wall,
-        compile_time_s=sum(compile_times),
-    )
+    return SACStage(trainer, config, stage, Path(run_dir), layout, log).run(resume, stop_after, force_config)
 
 
 def select_seed(evaluation: dict, objective: str) -> int:

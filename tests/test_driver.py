@@ -1,0 +1,79 @@
+"""The one training driver (tasrl_jax.driver.StageLoop) as train.py uses it: explicit config changes,
+and a stage stopped by SIGTERM at a chunk boundary with a checkpoint it resumes from."""
+
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from conftest import TINY
+
+import train
+from tasrl_jax.checkpoint import latest_step
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_reusing_a_finished_stage_with_another_config_is_refused_with_the_keys(tiny_nav1_run, tmp_path, capsys):
+    run = tmp_path / "nav1"
+    shutil.copytree(tiny_nav1_run, run)
+    assert train.main(["--env", "nav1", "--out", str(run), *TINY, "--set", "task.lr=0.05"]) == 1
+    error = capsys.readouterr().err
+    assert "task.lr: 0.0001 -> 0.05" in error and "--force-config" in error
+
+
+def test_the_env_is_not_a_set_override_and_an_empty_config_is_an_error(tmp_path):
+    with pytest.raises(SystemExit) as stop:
+        train.main(["--env", "nav1", "--set", "env=maze", "--print-config"])
+    assert stop.value.code == 2
+    empty = tmp_path / "empty.yaml"
+    empty.write_text("")
+    with pytest.raises(SystemExit) as stop:
+        train.main(["--config", str(empty), "--print-config"])
+    assert stop.value.code == 2
+
+
+def test_print_config_shows_the_resolved_config(capsys):
+    assert train.main(["--env", "nav1", "--set", "safety.lr=0.002", "--seeds", "2", "--print-config"]) == 0
+    out = capsys.readouterr().out
+    assert "env: nav1" in out and "num_seeds: 2" in out and "lr: 0.002" in out
+
+
+def test_sigterm_checkpoints_at_the_next_chunk_and_the_stage_resumes(tmp_path):
+    run = tmp_path / "nav1"
+    command = [sys.executable, str(ROOT / "train.py"), "--env", "nav1", "--stage", "task", "--out", str(run),
+               "--num-envs", "16", "--set", "task.num_iterations=100000", "--set", "task.log_every=20",
+               "--set", "task.eval_every=0", "--set", "task.checkpoint_every=0", "--set", "task.candidates=1",
+               "--set", "task.hidden_sizes=[16,16]", "--set", "task.updates_per_iteration=1"]
+    process = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    metrics = run / "task" / "metrics.csv"
+    deadline = time.time() + 600
+    while not (metrics.exists() and len(metrics.read_text().splitlines()) > 1):
+        assert process.poll() is None and time.time() < deadline, process.communicate()
+        time.sleep(0.5)
+    process.send_signal(signal.SIGTERM)
+    _, err = process.communicate(timeout=600)
+    assert process.returncode == 130, err
+    assert "SIGTERM received" in err and "--resume" in err
+    step = latest_step(run / "task")
+    assert step is not None and step % 20 == 0
+    rows = metrics.read_text().splitlines()[1:]
+    assert int(rows[-1].split(",")[0]) == step  # every chunk up to the checkpoint was logged, none after
+
+
+def test_eval_refuses_to_replace_results_with_a_table_that_lost_an_algorithm(tiny_nav1_run, tmp_path, capsys):
+    import eval as eval_cli
+
+    runs = tmp_path / "runs"
+    shutil.copytree(tiny_nav1_run, runs / "nav1", ignore=shutil.ignore_patterns("safety"))
+    saved = tmp_path / "results" / "nav1" / "perturbation.json"
+    saved.parent.mkdir(parents=True)
+    saved.write_text('{"algos": {"tasrl": {}, "sac": {}}}')
+    assert eval_cli.main(["--env", "nav1", "--sweep", "perturbation", "--runs", str(runs),
+                          "--out", str(tmp_path / "results")]) == 1
+    error = capsys.readouterr().err
+    assert "has tasrl, which" in error and "safety" in error and "--algos" in error
+    assert saved.read_text() == '{"algos": {"tasrl": {}, "sac": {}}}'
