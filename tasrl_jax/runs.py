@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import warnings
 from pathlib import Path
 from typing import Any, Callable, NamedTuple
 
@@ -166,11 +167,14 @@ def sac_policy(networks, params, config, section_config, learner: str, stage: st
     )
 
 
-def load_policy(stage_dir: str | Path, seed_index: int | None = None, step: int | None = None) -> Policy:
+def load_policy(stage_dir: str | Path, seed_index: int | None = None, step: int | None = None,
+                env: str | None = None, allow_unfinished: bool = False) -> Policy:
     """The policy trained into `stage_dir` (e.g. runs/nav1/task), from its latest checkpoint or `step`.
 
     seed_index None: the seed the stage selected (eval.json "selected_seed", see SACConfig.candidates),
-    else 0.
+    else 0. env: the env the caller runs it on; a folder trained on another is an error. A stage that
+    has not finished (no eval.json: stopped before its last iteration) loads with a warning unless
+    allow_unfinished.
 
     Raises FileNotFoundError for a missing folder and CheckpointError for a folder without a usable
     config.json or checkpoint; both name the path.
@@ -186,9 +190,27 @@ def load_policy(stage_dir: str | Path, seed_index: int | None = None, step: int 
         raise ckpt.CheckpointError(
             f"{path / ckpt.CONFIG_FILE}: unknown learner {learner!r}; known: {', '.join(POLICY_LOADERS)}"
         )
+    check_env(path, saved, env)
     if seed_index is None:
         seed_index = _selected_seed(path)
-    return POLICY_LOADERS[learner](path, saved, seed_index, step)
+    policy = POLICY_LOADERS[learner](path, saved, seed_index, step)
+    if not allow_unfinished:
+        warn_unfinished(path, policy.iteration, policy.section_config.num_iterations)
+    return policy
+
+
+def check_env(path: Path, saved: dict, env: str | None) -> None:
+    """A CheckpointError when the folder's config.json was trained on another env than `env` (None: any)."""
+    trained_on = saved.get("config", {}).get("env")
+    if env is not None and trained_on != env:
+        raise ckpt.CheckpointError(f"{path} was trained on {trained_on!r}, not {env!r}")
+
+
+def warn_unfinished(path: Path, iteration: int, num_iterations: int) -> None:
+    if not (path / EVAL_FILE).exists():
+        warnings.warn(f"{path} is unfinished (no {EVAL_FILE}, the stage's closing evaluation): its checkpoint is "
+                      f"iteration {iteration} of {num_iterations}; resume it with train.py --resume, or pass "
+                      "allow_unfinished=True", stacklevel=3)
 
 
 def _selected_seed(path: Path) -> int:
@@ -262,19 +284,28 @@ class SafetyPolicy:
         return self.networks.sample(self.params.policy, obs, key)[0]
 
 
-def load_safety(path, seed_index: int = 0, which: str = "best") -> SafetyPolicy:
-    """Rebuild π_safe from a safety/ folder (`which`: "best" evaluated model or the last "params")."""
+def load_safety(path, seed_index: int = 0, which: str = "best", env: str | None = None,
+                allow_unfinished: bool = False) -> SafetyPolicy:
+    """Rebuild π_safe from a safety/ folder (`which`: "best" evaluated model or the last "params");
+    env and allow_unfinished as for load_policy. The safety stage trains one seed: seed_index 0."""
     path = Path(path)
+    if which not in ("best", "params"):
+        raise ValueError(f"which must be 'best' or 'params', got {which!r}")
+    if seed_index != 0:
+        raise IndexError(f"seed_index {seed_index} out of range: {path} holds one safety policy (seed 0)")
     if not (path / ckpt.CONFIG_FILE).exists():
         raise FileNotFoundError(f"no trained safety policy at {path} (missing {ckpt.CONFIG_FILE})")
     saved = ckpt.load_config_dict(path)
     if saved.get("learner") != SAFETY_LEARNER:
         raise ckpt.CheckpointError(f"{path} holds a {saved.get('learner')!r} run, not a TAS-RL safety policy")
+    check_env(path, saved, env)
     config = config_from_json_dict(saved["config"])
     trainer = make_safety_trainer(config)
     abstract = jax.eval_shape(trainer.networks.init, jax.random.PRNGKey(0))
     params = ckpt.restore_checkpoint(path, {which: abstract})[which]
     meta = ckpt.read_meta(path)
+    if not allow_unfinished:
+        warn_unfinished(path, int(meta["iteration"]), config.safety.num_iterations)
     return SafetyPolicy(networks=trainer.networks, params=params, config=config, path=path,
                         iteration=int(meta["iteration"]), evaluation=meta.get("best_evaluation") or {})
 
@@ -294,15 +325,16 @@ def read_threshold(run_dir) -> dict:
     return data
 
 
-def load_shield(run_dir, threshold: float | None = None, seed_index: int = 0) -> Shield:
+def load_shield(run_dir, threshold: float | None = None, seed_index: int = 0, env: str | None = None) -> Shield:
     """Rebuild the shield of a run folder holding adversary/ and safety/ (and threshold.json unless
-    `threshold` is given, which overrides it)."""
+    `threshold` is given, which overrides it). env: the env the caller shields on; a run of another is
+    an error."""
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise FileNotFoundError(f"run folder not found: {run_dir}")
     layout = RunLayout(run_dir)
-    adversary = load_policy(layout.adversary)
-    safety = load_safety(layout.safety, seed_index=seed_index)
+    adversary = load_policy(layout.adversary, env=env)
+    safety = load_safety(layout.safety, seed_index=seed_index, env=env)
     if threshold is None:
         threshold, source = float(read_threshold(run_dir)["threshold"]), str(layout.threshold_file)
     else:

@@ -316,7 +316,7 @@ def run_sweep(sweep: str, env_name: str, runs_dir, algos: Sequence[str] | None =
     layout = RunLayout(env_dir)
     if not layout.adversary.is_dir():
         raise FileNotFoundError(f"the perturbations need the env's π_adv: no {layout.adversary}")
-    adversary = load_policy(layout.adversary)
+    adversary = load_policy(layout.adversary, env=env_name)
     factors = (1.0,) if sweep != "dynamics" else (DEFAULT_FACTORS if factors is None else factors)
     if sweep == "threshold" and thresholds is None:
         chosen = read_threshold(env_dir)

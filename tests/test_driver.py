@@ -77,3 +77,22 @@ def test_eval_refuses_to_replace_results_with_a_table_that_lost_an_algorithm(tin
     error = capsys.readouterr().err
     assert "has tasrl, which" in error and "safety" in error and "--algos" in error
     assert saved.read_text() == '{"algos": {"tasrl": {}, "sac": {}}}'
+
+
+def test_loaders_check_the_env_and_say_when_a_stage_is_unfinished(tiny_nav1_run, tmp_path):
+    import warnings
+
+    from tasrl_jax import load_policy, load_shield
+    from tasrl_jax.checkpoint import CheckpointError
+
+    with pytest.raises(CheckpointError, match="trained on 'nav1', not 'maze'"):
+        load_shield(tiny_nav1_run, env="maze")
+    assert load_policy(tiny_nav1_run / "task", env="nav1").env_name == "nav1"
+    stage = tmp_path / "task"
+    shutil.copytree(tiny_nav1_run / "task", stage)
+    (stage / "eval.json").unlink()  # what a stage stopped before its last iteration leaves
+    with pytest.warns(UserWarning, match="is unfinished .* iteration 50 of 50"):
+        load_policy(stage)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        load_policy(stage, allow_unfinished=True)
