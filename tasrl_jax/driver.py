@@ -244,6 +244,29 @@ def fmt_list(values) -> str:
     return "/".join(f"{v:.2f}" for v in values)
 
 
+class _Clock:
+    """Elapsed time of a stage's loop and an estimate of what is left, from the chunks after the first
+    (which also compiles)."""
+
+    def __init__(self, iteration: int, target: int):
+        self.start, self.target = time.perf_counter(), target
+        self.ticks: list[tuple[float, int]] = [(self.start, iteration)]
+
+    def tick(self, iteration: int) -> None:
+        self.ticks.append((time.perf_counter(), iteration))
+
+    def __str__(self) -> str:
+        (now, done), elapsed = self.ticks[-1], self.ticks[-1][0] - self.start
+        first = self.ticks[1] if len(self.ticks) > 2 else self.ticks[0]
+        rate = (now - first[0]) / max(done - first[1], 1)
+        left = "" if done >= self.target else f", ~{_duration(rate * (self.target - done))} left"
+        return f"{_duration(elapsed)} elapsed{left}"
+
+
+def _duration(seconds: float) -> str:
+    return f"{seconds:.0f} s" if seconds < 120 else f"{seconds / 60:.1f} min"
+
+
 @dataclasses.dataclass(frozen=True)
 class Cadence:
     """How a stage's iterations are chunked, evaluated and checkpointed (the learner section's keys)."""
@@ -368,6 +391,7 @@ class StageLoop:
 
     def _loop(self, runner, iteration, target, best, best_evaluation, writer, requests):
         run_dir, evaluation = self.run_dir, None
+        clock = _Clock(iteration, target)
         while iteration < target:
             n = min(self.cadence.log_every, target - iteration)
             chunk_start = time.perf_counter()
@@ -387,7 +411,8 @@ class StageLoop:
                     best, best_evaluation = distributed.fetch(self.params(runner)), dict(evaluation, iteration=iteration)
             rows = self.rows(metrics, iteration, runner, seconds, n, evaluation)
             writer.write(rows)
-            self.log(self.progress(rows, iteration, evaluation))
+            clock.tick(iteration)
+            self.log(f"{self.progress(rows, iteration, evaluation)} | {clock}")
             if self.cadence.due_checkpoint(iteration) or requests:
                 items, metadata = self.checkpoint(runner, iteration, evaluation, best, best_evaluation)
                 ckpt.save_checkpoint(run_dir, iteration, items, config=self.record, metadata=metadata)
