@@ -7,8 +7,9 @@ import pytest
 from jax.flatten_util import ravel_pytree
 
 import envs_mjx
+from tasrl_jax.checkpoint import restore_checkpoint, save_checkpoint
 from tasrl_jax.config import ConfigError
-from tasrl_jax.onpolicy import OnPolicyConfig, make_onpolicy_trainer
+from tasrl_jax.onpolicy import OnPolicyConfig, make_inference_fn, make_onpolicy_trainer
 from tasrl_jax.onpolicy.networks import RunningStats, gaussian_kl, make_onpolicy_networks
 from tasrl_jax.onpolicy.rollout import gae
 from tasrl_jax.onpolicy.trust_region import (CPO_INFEASIBLE, CPO_INFEASIBLE_NOW, CPO_PARTLY_FEASIBLE,
@@ -152,8 +153,12 @@ def test_one_seed_in_a_vmap_equals_that_seed_alone(algo):
     keys = jax.random.split(jax.random.PRNGKey(0), 2)
     runners, metrics = jax.jit(jax.vmap(lambda k: trainer.run(trainer.init(k), 2)))(keys)
     alone, alone_metrics = jax.jit(lambda k: trainer.run(trainer.init(k), 2))(keys[1])
+    # Batched matmuls sum in another order: float32 differences of ~1e-4 relative after CG and two
+    # iterations; a lane that saw another seed's data would differ at O(1).
     for batched, single in zip(jax.tree.leaves((runners, metrics)), jax.tree.leaves((alone, alone_metrics))):
-        np.testing.assert_allclose(batched[1], single, rtol=1e-4, atol=1e-5)  # float32 reduction order
+        np.testing.assert_allclose(batched[1], single, rtol=1e-3, atol=1e-4)
+    for name in ("episodes", "successes", "violations", "line_search_steps"):
+        np.testing.assert_array_equal(metrics[name][1], alone_metrics[name])
     assert bool(jnp.all(metrics["finite"]))
 
 
@@ -170,3 +175,18 @@ def test_trpo_learns_nav1():
     after = evaluate(runner, jax.random.PRNGKey(1))
     assert float(before["success_rate"]) == 0.0
     assert float(after["success_rate"]) >= 0.9
+
+
+def test_observation_statistics_are_saved_in_the_checkpointed_runner(tmp_path):
+    trainer = make_onpolicy_trainer(TINY, envs_mjx.make("nav1"))
+    runner = trainer.init(jax.random.PRNGKey(0))
+    stats = runner.training_state.obs_stats.update(jnp.full((5, 2), 3.0))
+    runner = runner.replace(training_state=runner.training_state.replace(obs_stats=stats))
+    save_checkpoint(tmp_path, 1, {"runner": runner})
+    restored = restore_checkpoint(tmp_path, {"runner": runner})["runner"]
+    assert float(restored.training_state.obs_stats.count) == TINY.num_envs + 5
+    for saved, loaded in zip(jax.tree.leaves(runner), jax.tree.leaves(restored)):
+        np.testing.assert_array_equal(saved, loaded)
+    act = make_inference_fn(trainer.networks)
+    obs = jnp.array([[-50.0, 0.0]])
+    np.testing.assert_array_equal(act(trainer.policy_params(runner), obs), act(trainer.policy_params(restored), obs))

@@ -1,8 +1,9 @@
 """OnPolicyConfig: the settings of one TRPO, CPO or PPO-Lagrangian learner, validated once.
 
-Defaults follow the TAS-RL code's CPO (dobro12/CPO: γ 0.99, GAE λ 0.97, max-KL 0.001 is its value,
-here 0.01 as its TRPO; damping 0.01/0.1, 10 CG iterations, line-search decay 0.8, cost limit 25 per
-1000-step episode) and Safety Gym's baselines; an env's yaml section overrides them.
+Defaults: γ 0.99, GAE λ 0.97, 10 CG iterations, line-search decay 0.8 and cost limit 25 per
+1000-step episode are the TAS-RL code's CPO (dobro12/CPO); max-KL 0.01 and damping 0.1 its TRPO
+(ikostrikov/pytorch-trpo; its CPO used 0.001 and 0.01); 256-256 tanh as Safety Gym's baselines.
+An env's config section overrides them.
 """
 
 from __future__ import annotations
@@ -45,7 +46,8 @@ class OnPolicyConfig:
     policy_lr / ppo_clip / ppo_epochs / ppo_minibatches / max_grad_norm: PPO's Adam, ratio clip, and SGD
         passes over the batch.
     lagrangian_init, lagrangian_kp, lagrangian_ki, lagrangian_kd: PID Lagrangian (Stooke et al. 2020)
-        on e = Ĵ_C − cost_limit: I ← max(0, I + ki·e), λ = max(0, λ_0 + kp·e + I + kd·max(0, Ĵ_C − Ĵ_C_prev)).
+        on e = Ĵ_C − cost_limit: I ← max(0, I + ki·e),
+        λ = max(0, λ_0 + kp·e + I + kd·max(0, Ĵ_C − Ĵ_C_prev)).
         kp = kd = 0 is projected gradient ascent on λ with step size ki.
     num_iterations, log_every, eval_every, checkpoint_every (0 = only at the end; multiples of
         log_every), eval_episodes.

@@ -141,7 +141,9 @@ def gaussian_kl(mean0, log_std0, mean1, log_std1) -> jax.Array:
     return jnp.sum(log_std1 - log_std0 + (var0 + (mean0 - mean1) ** 2) / (2.0 * var1) - 0.5, axis=-1)
 
 
-def make_onpolicy_networks(config, observation_size: int, action_size: int, action_low, action_high) -> OnPolicyNetworks:
+def make_onpolicy_networks(
+    config, observation_size: int, action_size: int, action_low, action_high
+) -> OnPolicyNetworks:
     """Networks for an OnPolicyConfig and an env's sizes and action box."""
     hidden = tuple(int(h) for h in config.hidden_sizes)
     return OnPolicyNetworks(
