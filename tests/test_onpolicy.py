@@ -49,7 +49,7 @@ def test_conjugate_gradient_solves_random_spd_system():
     a_key, b_key = jax.random.split(jax.random.PRNGKey(0))
     a = random_spd(a_key, 8)
     b = jax.random.normal(b_key, (8,))
-    x = conjugate_gradient(lambda v: a @ v, b, iterations=20)
+    x = jax.jit(lambda a, b: conjugate_gradient(lambda v: a @ v, b, iterations=20))(a, b)
     np.testing.assert_allclose(x, np.linalg.solve(np.asarray(a, np.float64), np.asarray(b, np.float64)), rtol=1e-3,
                                atol=1e-4)
 
@@ -60,11 +60,11 @@ def test_fisher_vector_product_equals_dense_fisher_times_v():
     dist_fn = lambda t: networks.distribution(unravel(t), data.stats, data.obs)
     old = jax.lax.stop_gradient(dist_fn(theta))
     mean_kl = lambda t: jnp.mean(gaussian_kl(*old, *dist_fn(t)))
-    fisher = jax.hessian(mean_kl)(theta)  # the Hessian of the KL at θ_old is the Fisher
+    fisher = jax.jit(jax.hessian(mean_kl))(theta)  # the Hessian of the KL at θ_old is the Fisher
     v = jax.random.normal(jax.random.PRNGKey(2), theta.shape)
-    np.testing.assert_allclose(fisher_vector_product(dist_fn, theta, 0.0)(v), fisher @ v, rtol=1e-4, atol=1e-6)
-    np.testing.assert_allclose(fisher_vector_product(dist_fn, theta, 0.3)(v), fisher @ v + 0.3 * v, rtol=1e-4,
-                               atol=1e-6)
+    fvp = jax.jit(lambda v, damping: fisher_vector_product(dist_fn, theta, damping)(v))
+    np.testing.assert_allclose(fvp(v, 0.0), fisher @ v, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(fvp(v, 0.3), fisher @ v + 0.3 * v, rtol=1e-4, atol=1e-6)
 
 
 def test_trpo_step_stays_inside_the_kl_trust_region_and_improves_the_surrogate():
@@ -93,7 +93,7 @@ def test_cpo_step_is_the_optimum_of_the_linearised_problem_when_feasible(seed, c
     fisher, g, b, f_inv_g, f_inv_b = cpo_problem(seed)
     # |c| = half the largest cost change the trust region allows: the constraint cuts the region.
     c = c_fraction * jnp.sqrt(2.0 * max_kl * (b @ f_inv_b))
-    x, case = cpo_step(g, b, c, f_inv_g, f_inv_b, max_kl)
+    x, case = jax.jit(cpo_step)(g, b, c, f_inv_g, f_inv_b, max_kl)
     assert int(case) == expected_case
     assert float(c + b @ x) <= 1e-5  # the linearised cost constraint holds
     assert float(0.5 * x @ fisher @ x) <= max_kl * (1 + 1e-3)  # inside the trust region
@@ -112,7 +112,7 @@ def test_cpo_step_is_the_pure_recovery_step_when_infeasible(seed):
     max_kl = 0.01
     fisher, g, b, f_inv_g, f_inv_b = cpo_problem(seed)
     c = 2.0 * jnp.sqrt(2.0 * max_kl * (b @ f_inv_b))  # twice what the whole trust region can remove
-    x, case = cpo_step(g, b, c, f_inv_g, f_inv_b, max_kl)
+    x, case = jax.jit(cpo_step)(g, b, c, f_inv_g, f_inv_b, max_kl)
     assert int(case) == CPO_INFEASIBLE
     np.testing.assert_allclose(x, -jnp.sqrt(2 * max_kl / (b @ f_inv_b)) * f_inv_b, rtol=1e-5)
     np.testing.assert_allclose(0.5 * x @ fisher @ x, max_kl, rtol=1e-3)  # on the trust region's edge

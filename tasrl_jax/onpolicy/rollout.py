@@ -30,7 +30,6 @@ class Batch(NamedTuple):
     final_obs: jax.Array
     terminated: jax.Array
     done: jax.Array
-    goal: jax.Array
 
 
 def gae(reward, value, next_value, terminated, done, gamma: float, lam: float) -> tuple[jax.Array, jax.Array]:

@@ -122,7 +122,7 @@ class OnPolicyTrainer:
             stats, episode_return, episode_cost = episode_metrics(
                 episode_return, episode_cost, reward, cost, done, info["goal"]
             )
-            transition = Batch(obs, action, reward, cost, info["final_obs"], terminated, done, info["goal"])
+            transition = Batch(obs, action, reward, cost, info["final_obs"], terminated, done)
             return (env_state, next_obs, episode_return, episode_cost), (transition, stats)
 
         carry = (runner.env_state, runner.obs, runner.episode_return, runner.episode_cost)
