@@ -8,7 +8,7 @@ from jax.flatten_util import ravel_pytree
 
 import envs_mjx
 from tasrl_jax.checkpoint import restore_checkpoint, save_checkpoint
-from tasrl_jax.config import ConfigError
+from tasrl_jax.config_io import ConfigError
 from tasrl_jax.onpolicy import OnPolicyConfig, make_inference_fn, make_onpolicy_trainer
 from tasrl_jax.onpolicy.networks import RunningStats, gaussian_kl, make_onpolicy_networks
 from tasrl_jax.onpolicy.rollout import gae

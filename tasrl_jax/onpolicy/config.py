@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import dataclasses
 
-from tasrl_jax.config import ACTIVATIONS, ConfigError, _check_choice, _check_positive, _check_range
+from tasrl_jax.config_io import ConfigError, _check_choice, _check_positive, _check_range
+from tasrl_jax.networks import ACTIVATIONS
 
 ONPOLICY_ALGORITHMS = ("trpo", "cpo", "ppo_lag")
 
