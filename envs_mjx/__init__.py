@@ -9,7 +9,18 @@ Bring your own: subclass `Env`, then `envs_mjx.register("my_env", MyEnv)`; every
 (`train.py --env my_env`, the shield, `eval.py`) then finds it by name.
 """
 
+import contextlib
+import io
 from typing import Callable
+
+# mujoco-mjx prints "Failed to import warp: ..." and "Failed to import mujoco_warp: ..." at import when its
+# optional Warp backend is not installed. These envs do not use that backend, and the lines read as errors, so
+# mujoco.mjx is imported here first with those two lines dropped (anything else it prints is passed on).
+with contextlib.redirect_stdout(io.StringIO()) as _mjx_import_output:
+    import mujoco.mjx  # noqa: F401
+for _line in _mjx_import_output.getvalue().splitlines():
+    if not _line.startswith(("Failed to import warp:", "Failed to import mujoco_warp:")):
+        print(_line)
 
 from envs_mjx.base import (AutoReset, Env, EnvState, EpisodeStats, ExploringStarts, StepResult, Transition,
                            episode_stats, fork, rollout)

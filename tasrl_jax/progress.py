@@ -8,6 +8,10 @@ Rows are flat dicts of numbers and strings; the first row written fixes the CSV 
 must have the same keys (use NaN for a value not measured this time). When a run resumes from a
 checkpoint at iteration k, rows after k (written after that checkpoint by the interrupted run) are
 dropped, so the files describe exactly the run that the checkpoints hold.
+
+The same rows also go to TensorBoard event files, in run_dir/tensorboard/seed_<S>/ (one folder per
+training seed, so the tags are the CSV's column names): `tensorboard --logdir runs/` shows every stage.
+Each numeric column is a scalar tag against the step column; NaN (not measured) is left out.
 """
 
 from __future__ import annotations
@@ -17,7 +21,13 @@ import json
 import math
 import os
 from pathlib import Path
+import shutil
+import time
 from typing import Any, Iterable, Mapping
+
+from tensorboardX.event_file_writer import EventsWriter
+from tensorboardX.proto.event_pb2 import Event
+from tensorboardX.summary import scalar
 
 def _is_primary() -> bool:
     from tasrl_jax.distributed import is_primary
@@ -27,6 +37,7 @@ def _is_primary() -> bool:
 
 CSV_FILE = "metrics.csv"
 JSONL_FILE = "metrics.jsonl"
+TENSORBOARD_DIR = "tensorboard"
 
 
 class MetricsWriter:
@@ -41,8 +52,12 @@ class MetricsWriter:
         self.step_key = step_key
         self.columns: list[str] | None = None
         self.active = _is_primary()
+        self.tensorboard_dir = self.run_dir / TENSORBOARD_DIR
+        self._event_writers: dict[Any, EventsWriter] = {}
         if not self.active:
             return
+        # The event files are rebuilt from the rows kept (none, or those up to the resumed checkpoint).
+        shutil.rmtree(self.tensorboard_dir, ignore_errors=True)
         if resume_from is None:
             for path in (self.csv_path, self.jsonl_path):
                 if path.exists():
@@ -94,6 +109,33 @@ class MetricsWriter:
                 handle.write(json.dumps(_finite_or_none(row)) + "\n")
             handle.flush()
             os.fsync(handle.fileno())
+        self._write_events(rows)
+
+    def _write_events(self, rows: list[dict]) -> None:
+        """Each numeric column as a TensorBoard scalar (tag = column name) at step row[step_key].
+
+        Written synchronously (no background thread), so the events are on disk when write() returns."""
+        for row in rows:
+            seed = row.get("seed")
+            if seed not in self._event_writers:
+                folder = self.tensorboard_dir / (f"seed_{seed}" if seed is not None else "all")
+                folder.mkdir(parents=True, exist_ok=True)
+                self._event_writers[seed] = EventsWriter(str(folder / "events"))
+            summaries = [scalar(tag, float(value)) for tag, value in row.items()
+                         if tag not in (self.step_key, "seed") and not isinstance(value, (str, bool))
+                         and value is not None and math.isfinite(value)]
+            event = Event(wall_time=time.time(), step=int(row[self.step_key]))
+            for summary in summaries:
+                event.summary.value.extend(summary.value)
+            self._event_writers[seed].write_event(event)
+        for writer in self._event_writers.values():
+            writer.flush()
+
+    def close(self) -> None:
+        """Flush and close the event files (the CSV and JSON lines are complete after every write)."""
+        for writer in self._event_writers.values():
+            writer.close()
+        self._event_writers.clear()
 
 
 def _finite_or_none(row: Mapping[str, Any]) -> dict:

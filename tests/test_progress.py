@@ -1,0 +1,53 @@
+"""The metrics writer's TensorBoard event files: the same tags and values as metrics.csv."""
+
+import csv
+import math
+import struct
+from pathlib import Path
+
+from tensorboardX.proto import event_pb2
+
+from tasrl_jax.progress import MetricsWriter
+
+
+def read_scalars(folder: Path) -> dict[str, list[tuple[int, float]]]:
+    """tag -> [(step, value)] from every event file in folder (TFRecord framing, read without TensorFlow)."""
+    scalars: dict[str, list[tuple[int, float]]] = {}
+    for path in sorted(folder.glob("events.out.tfevents.*")):
+        data = path.read_bytes()
+        offset = 0
+        while offset < len(data):
+            (length,) = struct.unpack("<Q", data[offset:offset + 8])
+            event = event_pb2.Event.FromString(data[offset + 12:offset + 12 + length])
+            offset += 12 + length + 4
+            for value in event.summary.value:
+                scalars.setdefault(value.tag, []).append((event.step, value.simple_value))
+    return scalars
+
+
+def rows(seed, iterations):
+    return [{"iteration": it, "seed": seed, "env_steps": 64 * it, "return": -10.0 * it + seed,
+             "eval_violation_rate": 0.5 if it % 2 == 0 else math.nan, "stage": "task"} for it in iterations]
+
+
+def test_event_files_hold_the_csv_columns_per_seed_and_follow_a_resume(tmp_path):
+    writer = MetricsWriter(tmp_path)
+    writer.write(rows(0, [1, 2, 3]) + rows(1, [1, 2, 3]))
+    writer.close()
+    with open(tmp_path / "metrics.csv") as handle:
+        columns = next(csv.reader(handle))
+    numeric = [c for c in columns if c not in ("iteration", "seed", "stage")]
+
+    for seed in (0, 1):
+        scalars = read_scalars(tmp_path / "tensorboard" / f"seed_{seed}")
+        assert sorted(scalars) == sorted(numeric)
+        assert scalars["return"] == [(1, -10.0 + seed), (2, -20.0 + seed), (3, -30.0 + seed)]
+        assert scalars["env_steps"] == [(1, 64.0), (2, 128.0), (3, 192.0)]
+        assert scalars["eval_violation_rate"] == [(2, 0.5)]  # NaN = not measured: no point
+
+    # A resume from the checkpoint at iteration 2 drops iteration 3 from the event files too.
+    resumed = MetricsWriter(tmp_path, resume_from=2)
+    resumed.write(rows(0, [3]))
+    resumed.close()
+    assert read_scalars(tmp_path / "tensorboard" / "seed_0")["return"] == [(1, -10.0), (2, -20.0), (3, -30.0)]
+    assert read_scalars(tmp_path / "tensorboard" / "seed_1")["return"] == [(1, -9.0), (2, -19.0)]
