@@ -48,7 +48,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from anywher
 import envs_mjx  # noqa: E402
 from envs_mjx import navigation  # noqa: E402
 
-# The maze task constants (SPEC §2 "Maze"), for the sequential loop around the CPU MuJoCo step.
+# The maze task constants (docs/maze.md), for the sequential loop around the CPU MuJoCo step.
 MAZE_GOAL = np.array([0.25, 0.0])
 MAZE_GOAL_DISTANCE = 0.03
 MAZE_HORIZON = 100

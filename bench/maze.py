@@ -2,7 +2,7 @@
 pipeline (`backend="mjx"`), env-steps/s of `jit(vmap(env.step))` against the batch size, and the effect
 of unrolling the 500-substep loop.
 
-    python bench/maze.py --batch-sizes 16 256 4096 --unroll 1 --out /tmp/maze_cpu.json
+    python bench/maze.py --batch-sizes 16 256 4096 --unroll 1 --out maze_cpu.json
     python bench/maze.py --batch-sizes 1024 16384 131072 1048576 --unroll 1 5 25 --backends fused
 
 Each measurement: one compile + warm-up call, then the best of --repeats calls of one env step from

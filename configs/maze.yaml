@@ -1,5 +1,5 @@
-# Maze (SPEC §2): the Recovery RL maze, an MJX point robot through two wall gaps to (0.25, 0).
-# Defaults are SPEC §8 (public configs); every change from them says why.
+# Maze (the paper's App. D.1, docs/maze.md): the Recovery RL maze, an MJX point robot through two wall gaps to (0.25, 0).
+# Defaults are the paper's Table 3 and the public configs; every change from them says why.
 env: maze
 # 500 contact substeps per env step: the fused solver (envs_mjx.maze_solver) runs ~4k env steps/s on
 # the 2-core CPU from 16 envs up (bench/RESULTS.md); 16 keeps the safety stage's forks (16 x 100 per
@@ -13,18 +13,18 @@ task:                # π_task: SAC on the env reward
   # Added: this stage's own env count (the run's num_envs, 16, sizes the safety stage's forks).
   # 64 envs x 6000 iterations = 385k env steps with 24k updates: the measured run below.
   num_envs: 64
-  hidden_sizes: [512, 512]   # SPEC §8 (public config)
+  hidden_sizes: [512, 512]   # public config
   activation: relu
   normalize_observations: true   # obs / (0.3, 0.3), the arena's half-width
-  lr: 1.0e-4                 # SPEC §8
+  lr: 1.0e-4                 # public config
   alpha_lr: 3.0e-4
   # Changed from SAC's usual 1.0: a step's reward is ~-0.2, and the entropy of the tiny action box
   # ([-0.1, 0.1]^2) is ~-6.6 nats at the target; α = 0.01 keeps the bonus below the reward.
   initial_alpha: 0.01
   batch_size: 256            # changed from 64: see configs/nav1.yaml
   updates_per_iteration: 4
-  discount: 0.99             # SPEC §8
-  tau: 0.005                 # SPEC §8
+  discount: 0.99             # public config
+  tau: 0.005                 # public config
   reward_scale: 1.0          # -d is already O(0.1) a step
   # Added (as nav1/nav2): a violation ends the episode and stops the -d cost stream, so a crash into
   # the wall 0.05 away would beat the ~20-step way to the goal. 10 is about 3x the return of the
@@ -54,10 +54,10 @@ task:                # π_task: SAC on the env reward
 
 adversary:           # π_adv, Q_adv: SAC on the cost C (1 on a violation)
   objective: cost
-  hidden_sizes: [512, 512]   # SPEC §8
+  hidden_sizes: [512, 512]   # public config
   activation: relu
   normalize_observations: true
-  lr: 3.0e-4                 # SPEC §8
+  lr: 3.0e-4                 # public config
   alpha_lr: 3.0e-4
   initial_alpha: 0.01        # changed from 1.0: C is at most 1 per episode (see task)
   batch_size: 256
@@ -99,23 +99,23 @@ safety:              # π_safe, Q_est, VAE: TAS-RL's Algorithm 1 (Table 3)
   # one corner of the action box at every state within 1-3 iterations, before Q_est had learned
   # Q_adv's action dependence, and stayed there (tanh saturated, no gradient): safety ratio 0.00,
   # shielded violations at AAA 100 % 100 of 100. At 3e-5: 0.95 and 0/0 by iteration 8 (seed 0, CPU,
-  # --fork-every 5; docs/results.md). The initial std stays SPEC's 0.1, the whole action box: a
+  # --fork-every 5; docs/results.md). The initial std stays the public code's 0.1, the whole action box: a
   # narrower one (0.01, 0.03) saturated the same way at 3e-5, as Q_est then sees too few actions.
   lr: 3.0e-5
   beta: 0.7                  # Table 3
   eta: 0.5                   # Table 3
   vae_hidden_sizes: [256, 256]  # not in Table 3; the public code's VAE is small
   vae_lr: 1.0e-3
-  vae_beta_kl: 0.0           # SPEC §3: 0 reproduces the public code (a deterministic auto-encoder)
+  vae_beta_kl: 0.0           # Algorithm 1's VAE: 0 reproduces the public code (a deterministic auto-encoder)
   critic_lr: 3.0e-4
-  lookahead: 2               # m, SPEC §3
-  # Changed from "next_obs" (SPEC §3, the public code: the look-ahead starts at the stored s'): then
+  lookahead: 2               # m, Algorithm 1's look-ahead
+  # Changed from "next_obs" (the public code: the look-ahead starts at the stored s'): then
   # Q_est's target depends on the sampled action only through Q_adv(s, a), and π_safe followed
   # Q_adv's one-step argmin, which from the start box is the (-0.1, -0.1) corner, away from where
   # π_adv drives: π_safe ran into the left wall from every state (safety ratio 0.00 in iterations
   # 3-11 of seed 1 and 13 of seed 0's first 14). "model" starts it at VAE(s, a), so the target sees
   # where the action leads: 0.00 in iterations 2-5 of seed 1 and 1-3 of seed 0, and 0.99-1.00 from
-  # iteration 6 (seed 1) and 4 (seeds 0 and 2) to the end (session 15, docs/results.md).
+  # iteration 6 (seed 1) and 4 (seeds 0 and 2) to the end (docs/results.md).
   lookahead_from: model
   fork_every: 1              # fork at every behaviour step, as the paper
   # Changed from batch 64 and 2 updates per behaviour episode (public code): one iteration forks
@@ -128,12 +128,12 @@ safety:              # π_safe, Q_est, VAE: TAS-RL's Algorithm 1 (Table 3)
   # Added: a checkpoint every 5 iterations (the default is only at the end). This stage runs 13-25 min
   # on the 2-core CPU, and a run stopped before its end had nothing to resume from or to evaluate. The
   # checkpoints do not change the run: iterations 1-20 were the same to the last digit with and without
-  # them (seed 1, session 13).
+  # them (seed 1).
   checkpoint_every: 5
   eval_every: 1              # evaluation keeps the best model (shielded violations at AAA 0 % + 100 %)
   eval_episodes: 100
   # Changed from "sample" (Algorithm 2's a ~ pi_safe(s)): pi_safe's action in every evaluation is its
-  # mean, as pi_task's is. Its learned state-independent std starts at SPEC's 0.1 and, at this lr
+  # mean, as pi_task's is. Its learned state-independent std starts at the public code's 0.1 and, at this lr
   # (3e-5), is still 0.096 after 20 iterations: a sample is noise over the whole +-0.1 action box.
   # With the mean the same seed-0 model had 0 / 0 shielded violations (AAA 0 / 100 %) where samples
   # crashed in 4 / 15 (docs/results.md). Training still samples.
@@ -141,9 +141,9 @@ safety:              # π_safe, Q_est, VAE: TAS-RL's Algorithm 1 (Table 3)
   # Changed from false (the public code): pi_safe's samples are clipped into the action box before
   # Q_est, Q_adv and pi_safe's loss read them. With std 0.1 the Gaussian covers the whole +-0.1 box,
   # so over half the samples lay outside it, where both critics only extrapolate, and pi_safe's mean
-  # did not follow Q_est: on seed 1 (session 13) argmin_a Q_est was safe (shielded 0 / 0) while
+  # did not follow Q_est: on seed 1 argmin_a Q_est was safe (shielded 0 / 0) while
   # pi_safe's mean crashed (1 / 2 fresh, 4 / 3 on a held-out key). Clipped, the same run gave 0 / 0 on
-  # both (docs/results.md, session 13).
+  # both (docs/results.md).
   clip_samples: true
 
 baselines:           # RP, LR, RSPO, RCPO, SQRL, RRL-MF (tasrl_jax/baselines): each is the task section's
@@ -151,7 +151,7 @@ baselines:           # RP, LR, RSPO, RCPO, SQRL, RRL-MF (tasrl_jax/baselines): e
   risk_hidden_sizes: [256, 256]   # Table 4: Q_risk 2 x 256, sigmoid output (fixed in the code)
   risk_activation: relu
   risk_lr: 3.0e-4                 # not in Table 4: Recovery RL's critic step (as our SAC critics)
-  risk_tau: 0.005                 # as SAC's tau (SPEC section 8)
+  risk_tau: 0.005                 # as SAC's tau (public config)
   risk_discount: 0.5            # Table 4: gamma_risk
   risk_threshold: 0.15           # Table 4: epsilon_risk
   # Multipliers in env reward units (the losses scale them by task.reward_scale like the reward).

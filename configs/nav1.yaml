@@ -1,5 +1,5 @@
-# Navigation 1 (SPEC §2): the corridor. One section per learner; shared keys at the top.
-# Defaults are SPEC §8 (public configs); every change from them says why. Measurements behind the
+# Navigation 1 (the paper's App. D.1, docs/envs.md): the corridor. One section per learner; shared keys at the top.
+# Defaults are the paper's Table 3 and the public configs; every change from them says why. Measurements behind the
 # choices: docs/results.md ("SAC").
 env: nav1
 num_envs: 128        # parallel envs per seed, sized for a 2-core CPU (train.py --num-envs 256 works too)
@@ -8,14 +8,14 @@ num_seeds: 1         # train.py --seeds 4 trains four seeds at once (vmap)
 
 task:                # π_task: SAC on the env reward
   objective: reward
-  hidden_sizes: [128, 128]   # SPEC §8 (public config)
+  hidden_sizes: [128, 128]   # public config
   activation: relu
   # Raw (x, y) in: dividing by the env's observation_scale (50, 5) made nav SAC learn slower
   # (nav2: 0 of 6 seeds reached the goal in 1000 iterations with it, 2 of 2 without).
   normalize_observations: false
-  lr: 1.0e-4                 # SPEC §8
+  lr: 1.0e-4                 # public config
   alpha_lr: 3.0e-4
-  # Changed from SAC's usual 1.0 (SPEC gives none): with reward_scale below a step is worth ~0.5 and
+  # Changed from SAC's usual 1.0 (the paper gives none): with reward_scale below a step is worth ~0.5 and
   # α = 1 would let entropy dominate; α is learned from 0.1 on (it ends near 0.03).
   initial_alpha: 0.1
   # Changed from 64: 128 envs write 128 transitions per iteration and 4 updates of 256 replay each one
@@ -23,8 +23,8 @@ task:                # π_task: SAC on the env reward
   # ~1e5 sequential updates); larger batches cost little more per update on the CPU and less noise.
   batch_size: 256
   updates_per_iteration: 4
-  discount: 0.99             # SPEC §8
-  tau: 0.005                 # SPEC §8
+  discount: 0.99             # public config
+  tau: 0.005                 # public config
   # Added: rewards are -distance (~-50 a step at the start, returns ~-1400); scaling by 0.01 keeps Q
   # near O(10) so Adam at lr 1e-4 can fit it. The optimal policy does not change (α is learned).
   reward_scale: 0.01
@@ -48,10 +48,10 @@ adversary:           # π_adv, Q_adv: SAC on the cost C (1 on a violation)
   # Added: 3 seeds in one vmap, the one with the most violations is π_adv (SACConfig.candidates).
   # SAC on the sparse cost is seed-fragile: 1 of 3 GPU seeds collapsed to 0 % violations (docs/results.md).
   candidates: 3
-  hidden_sizes: [512, 512]   # SPEC §8
+  hidden_sizes: [512, 512]   # public config
   activation: relu
   normalize_observations: false  # as the task
-  lr: 3.0e-4                 # SPEC §8
+  lr: 3.0e-4                 # public config
   # Changed from 3e-4 (the usual SAC value, for ~1e6 updates): in ~1000-2000 updates α must get from
   # 0.1 to its equilibrium, and Adam moves log α by at most alpha_lr a step. At 3e-4 α stayed near 0.1,
   # the entropy bonus (~0.1 x 1.2 a step over ~60 discounted steps) outweighed the single C = 1, and one
@@ -61,8 +61,8 @@ adversary:           # π_adv, Q_adv: SAC on the cost C (1 on a violation)
   initial_alpha: 0.1         # changed from 1.0: C is at most 1 per episode; α = 1 would swamp it
   batch_size: 256            # changed from 64: see task
   updates_per_iteration: 4   # changed from 2 with tau: twice the critic steps for the same env steps
-  discount: 0.99             # SPEC §8
-  # Changed (Q_adv is the shield's critic, read against T_shield): tau 0.05 instead of SPEC's 0.005,
+  discount: 0.99             # public config
+  # Changed (Q_adv is the shield's critic, read against T_shield): tau 0.05 instead of the public config's 0.005,
   # and no entropy bonus in the critic's target (entropy_backup below), so that Q_adv is pi_adv's
   # discounted violation probability, fitted within this run's few thousand updates. With tau 0.005
   # a bootstrap step takes ~200 updates to reach the target: after nav1's 800 updates Q_adv along
@@ -97,9 +97,9 @@ safety:              # π_safe, Q_est, VAE: TAS-RL's Algorithm 1 (Table 3)
   eta: 0.5                   # Table 3
   vae_hidden_sizes: [256, 256]  # not in Table 3; the public code's VAE is small
   vae_lr: 1.0e-3
-  vae_beta_kl: 0.0           # SPEC §3: 0 reproduces the public code (a deterministic auto-encoder)
+  vae_beta_kl: 0.0           # Algorithm 1's VAE: 0 reproduces the public code (a deterministic auto-encoder)
   critic_lr: 3.0e-4
-  lookahead: 2               # m, SPEC §3
+  lookahead: 2               # m, Algorithm 1's look-ahead
   fork_every: 1              # fork at every behaviour step, as the paper
   # Changed from batch 64 and 2 updates per behaviour episode (public code): one iteration forks
   # num_envs x 100 states and writes up to ~1.3 M transitions, so 64 updates of 256 per iteration.
@@ -116,7 +116,7 @@ baselines:           # RP, LR, RSPO, RCPO, SQRL, RRL-MF (tasrl_jax/baselines): e
   risk_hidden_sizes: [256, 256]   # Table 4: Q_risk 2 x 256, sigmoid output (fixed in the code)
   risk_activation: relu
   risk_lr: 3.0e-4                 # not in Table 4: Recovery RL's critic step (as our SAC critics)
-  risk_tau: 0.005                 # as SAC's tau (SPEC section 8)
+  risk_tau: 0.005                 # as SAC's tau (public config)
   risk_discount: 0.8            # Table 4: gamma_risk
   risk_threshold: 0.3           # Table 4: epsilon_risk
   # Multipliers in env reward units (the losses scale them by task.reward_scale like the reward).

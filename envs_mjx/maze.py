@@ -39,7 +39,7 @@ The MJX model (`MJX_XML`) differs from the original only where MJX forces it or 
 Everything else is the original: Euler (damping integrated implicitly, as in MuJoCo's Euler), timestep
 0.002 s, SUBSTEPS = 500, friction 1 on tool-wall contacts (the tool's condim 3 wins over the walls'
 condim 1, pyramidal cone), default solref / solimp. Fewer, longer substeps were measured and do not meet
-the spec's tolerance (positions within 1e-3 and equal cost flags on >= 99 % of transitions): already at
+the equivalence criterion (positions within 1e-3 and equal cost flags on >= 99 % of transitions): already at
 100 substeps 2.4 % of transitions end more than 1e-3 away and flags agree on 95.2 % (docs/maze.md),
 because the impact transient and the creep of a tool pressed against a wall while sliding along it
 depend on the timestep. `make_maze(substeps=...)` builds such a variant for speed studies only.
@@ -50,7 +50,7 @@ written out for the two dofs, 9-26x faster than MJX on a CPU (bench/RESULTS.md),
 
 Measured against the cylinder reference with exact contact detection (tests/test_maze.py,
 docs/maze.md): final position within 1e-3 and the same cost flag on 99.6 % of 12 288 fresh wall-rich
-transitions (100 % of the CI sample, 99.6 % of the 2048-pair test sample), the spec's >= 99 %.
+transitions (100 % of the CI sample, 99.6 % of the 2048-pair test sample), the criterion's >= 99 %.
 
 The wall contact for the cost and for "already in contact" is computed geometrically: the distance from
 the tool centre to each wall box in the plane minus the radius, <= 0 means touching. For sphere-box and
@@ -263,7 +263,7 @@ class Maze(Env):
     def _reset_qpos(self, key, params):
         # The start box lies left of the x = -0.1 wall line with its right edge at the tool radius from
         # the wall face, so candidates touch only on that boundary (measure zero); the redraw is kept
-        # because the spec asks for it and costs nothing.
+        # because a start must be free of contact and it costs nothing.
         return self._first_free(key, self.start_box)
 
     def _explore_qpos(self, key, params):

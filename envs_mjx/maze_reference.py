@@ -18,7 +18,7 @@ without the visual assets (skybox, materials, camera, light, invisible target):
 One env step (`reference_step`), as `MazeNavigation.step`: velocities zero, control = action (clipped to
 +-0.1), and 500 MuJoCo steps (1 s) unless the tool already touches a wall, then velocities zero again.
 The cost is 1 iff the tool touches a wall at the final position. Two deliberate differences from the
-original code, both as the spec asks: contacts are counted tool-wall only (not `ncon > 3`), and they are
+original code, both on purpose: contacts are counted tool-wall only (not `ncon > 3`), and they are
 evaluated at the final position (after `mj_forward`), whereas the original reads `ncon` left over from
 the last `mj_step`, i.e. the contacts of the position one substep (at most ~1e-4) earlier. The original
 also carries the solver warm start across env steps; here every transition starts from fresh data, so a

@@ -1,6 +1,6 @@
 """Navigation 1 and Navigation 2: a point mass on two slide joints, as one MJX system.
 
-How the drag acts (SPEC §2): each env step sets the joint velocities to the action (distance per unit
+How the drag acts (docs/envs.md): each env step sets the joint velocities to the action (distance per unit
 time) and lets the mass coast for one unit of time under joint damping c = air resistance, in
 `SUBSTEPS` MuJoCo Euler steps of h = 1 / SUBSTEPS. MuJoCo's Euler integrator treats joint damping
 implicitly, so each substep multiplies the velocity by r = m / (m + h c) and then moves the position by
@@ -59,7 +59,7 @@ NAV2_EXPLORE = (-60.0, 10.0, -20.0, 20.0)
 
 @struct.dataclass
 class NavParams:
-    """Dynamics parameters (SPEC §2, Table 5): σ = noise_scale, c = air_resistance (joint damping).
+    """Dynamics parameters (the paper's Table 5): σ = noise_scale, c = air_resistance (joint damping).
 
     gain is derived, never set by hand: `Navigation.prepare` fills it with the MJX gain of
     air_resistance (a scalar; both joints have the same damping); None = each step simulates it.
@@ -86,7 +86,7 @@ def in_boxes(pos: jax.Array, boxes: jax.Array) -> jax.Array:
 
 
 class Navigation(Env):
-    """nav1 / nav2 (SPEC §2). Observation = state = (x, y); action in [-1, 1]^2."""
+    """nav1 / nav2 (the paper's App. D.1, docs/envs.md). Observation = state = (x, y); action in [-1, 1]^2."""
 
     observation_size = 2
     action_size = 2

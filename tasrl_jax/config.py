@@ -198,7 +198,7 @@ class SACConfig:
 
 @dataclasses.dataclass(frozen=True)
 class SafetyConfig:
-    """TAS-RL's safety learner (Algorithm 1): π_safe, Q_est and the VAE (SPEC §3, Table 3).
+    """TAS-RL's safety learner (Algorithm 1): π_safe, Q_est and the VAE (the paper's App. A and Table 3).
 
     hidden_sizes / activation: π_safe and each Q_est head (Table 3); initial_log_std: π_safe's
         state-independent log-std at the start (log 0.1).
@@ -208,7 +208,7 @@ class SafetyConfig:
     beta (β): probability that a behaviour action comes from π_task; eta (η): else from π_adv with this
         probability, else uniform.
     lookahead: m, the VAE look-ahead steps in the Q_est target; lookahead_from: where they start,
-        "next_obs" (SPEC §3: the stored s') or "model" (VAE(s, a) for the sampled a, so the target
+        "next_obs" (Algorithm 1, the public code: the stored s') or "model" (VAE(s, a) for the sampled a, so the target
         follows that action beyond one step); fork_every: fork the behaviour envs at
         every k-th step (1 = every step, as the paper).
     batch_size / updates_per_iteration: each update step draws one batch for the VAE, Q_est and π_safe.
@@ -282,7 +282,7 @@ BASELINE_ALGORITHMS = ("rp", "lr", "rspo", "rcpo", "sqrl", "rrl_mf")
 
 @dataclasses.dataclass(frozen=True)
 class BaselinesConfig:
-    """The safe-RL baselines (SPEC §4, tasrl_jax.baselines). Each is the `task` section's SAC (networks,
+    """The safe-RL baselines (the paper's App. E, tasrl_jax.baselines). Each is the `task` section's SAC (networks,
     optimiser, budget, reward_scale and cost_penalty) plus its own rule; defaults are Table 4's nav1 row.
 
     risk_hidden_sizes / risk_activation: each of Q_risk's twin MLPs (Table 4: 2 × 256; the sigmoid

@@ -142,7 +142,7 @@ def squashed_gaussian_log_prob(action: jax.Array, mean: jax.Array, log_std: jax.
 class GaussianPolicy(nn.Module):
     """An unsquashed Gaussian: mean = scaled tanh of an MLP, std state-independent and learned.
 
-    (The TAS-RL safety policy π_safe of SPEC §3: initial log-std log(0.1).) Returns (mean, log_std),
+    (The TAS-RL safety policy π_safe of Algorithm 1: initial log-std log(0.1).) Returns (mean, log_std),
     mean (..., A) inside [low, high], log_std (A,) broadcast to the mean's shape.
     """
 

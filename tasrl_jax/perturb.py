@@ -1,4 +1,4 @@
-"""Action perturbations of the robustness study (SPEC §6), applied to the task policy's action.
+"""Action perturbations of the robustness study (the paper's App. F.1), applied to the task policy's action.
 
     action = perturb(key, mode, rate, action, random_action, adversary_action)
 

@@ -1,4 +1,4 @@
-"""The robustness study's engine (SPEC §6): one compiled computation per algorithm and sweep.
+"""The robustness study's engine (the paper's App. F–G): one compiled computation per algorithm and sweep.
 
     study = make_study(env, agent, adversary, place="policy", episodes=100)
     metrics = study(agent.params, adversary.params, env_params, kind, rate, key)   # scalars

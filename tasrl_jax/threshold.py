@@ -1,4 +1,4 @@
-"""The threshold tool (SPEC §5): histogram Q_adv before violations and pick T_shield.
+"""The threshold tool (the paper's App. B, Fig. 1): histogram Q_adv before violations and pick T_shield.
 
     python -m tasrl_jax.threshold --env nav1 nav2 maze          # runs/<env>/ of each, one call
 
@@ -26,9 +26,9 @@ never reached the goal), which is why the safe values now take part in the choic
 reports both shares; a safe share above one half is a warning.
 
 Checking T_shield on the sweep (`threshold_after_sweep`): the histogram rule knows nothing of the task
-or of partly perturbed episodes. On the maze (seed 2, session 15) its T_shield sat just below the
+or of partly perturbed episodes. On the maze (seed 2) its T_shield sat just below the
 Q_adv of π_task's passage through the second gap, and the shield turned π_task back at every try
-(success 0.00). On nav2 (seed 2, session 16) it sat above the Q_adv that π_adv's step into the
+(success 0.00). On nav2 (seed 2) it sat above the Q_adv that π_adv's step into the
 obstacle's corner reads on π_task's way past it: 0 violations at AAA 0 % and 100 %, but 27 of 100 at
 75 %. So the sweep plays every AAA rate of Tables 6-8 (SWEEP_RATES). Sweep thresholds rank by safety:
 fewer violating episodes at AAA 0 % + 100 % (item 5's counts) first, then fewer over all swept rates.

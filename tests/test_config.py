@@ -24,7 +24,7 @@ def test_every_env_config_loads_with_the_spec_defaults(env):
     config = load_config(env)
     assert config.env == env
     assert config.task.objective == "reward" and config.adversary.objective == "cost"
-    # SPEC §8: task hidden maze 512, nav1 128, nav2 512 (changed to 128 in configs/nav2.yaml, a measured
+    # The public configs: task hidden maze 512, nav1 128, nav2 512 (changed to 128 in configs/nav2.yaml, a measured
     # choice explained there); adversary 512; γ 0.99 (the maze and nav2 adversaries' 0.5 and 0.65,
     # Table 4's γ_risk, are measured choices explained in their configs); τ 0.005 (the adversary's 0.05 with a plain,
     # entropy-free target is a measured choice explained in the configs: Q_adv is the shield's critic).

@@ -1,4 +1,4 @@
-"""The rules of SPEC §2 for nav1 / nav2, and the shared interface (fork, rollout, auto-reset)."""
+"""The rules of nav1 / nav2 (docs/envs.md), and the shared interface (fork, rollout, auto-reset)."""
 
 import jax
 import jax.numpy as jnp

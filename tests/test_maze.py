@@ -1,6 +1,6 @@
 """The maze env against the CPU MuJoCo reference of the original model, plus its env rules.
 
-Tolerances are the spec's: a transition agrees when the env's final position is within 1e-3 (max over
+Tolerances are docs/maze.md's equivalence criterion: a transition agrees when the env's final position is within 1e-3 (max over
 x, y) of the reference's and the cost flags are equal; >= 99 % of transitions must agree. The reference
 is the original cylinder model with exact contact detection (maze_reference.Reference; with MuJoCo's
 default options shallow contacts below ~1e-7 to 6e-7 are dropped, a rounding artefact tested here too).
@@ -29,7 +29,7 @@ from envs_mjx.maze import (
 from envs_mjx.maze_reference import Reference, reference_xml
 
 BATCH = 256
-POS_TOL = 1e-3  # spec: final positions within 1e-3 ...
+POS_TOL = 1e-3  # docs/maze.md: final positions within 1e-3 ...
 AGREEMENT = 0.99  # ... and identical cost flags on >= 99 % of transitions
 ARENA = 0.3 - TOOL_RADIUS  # the tool centre's reachable box is [-ARENA, ARENA]^2
 
@@ -156,7 +156,7 @@ def equivalence_sample(batched_step, ref, n, seed):
 
 
 def check_equivalence(batched_step, ref, n, seed):
-    """The spec's criterion: position within 1e-3 and equal cost flag on >= 99 % of transitions."""
+    """The equivalence criterion (docs/maze.md): position within 1e-3 and equal cost flag on >= 99 % of transitions."""
     ref_q, ref_c, env_q, env_c = equivalence_sample(batched_step, ref, n, seed)
     stats = agreement(env_q, env_c, ref_q, ref_c)
     print(f"\nmaze vs reference (n {n}, seed {seed}): {stats}")
@@ -389,7 +389,7 @@ def test_damping_sweep_one_compile_and_matches_reference(batched_step, ref, trac
     """A batch of MazeParams with different damping is one vmap (no recompilation), and each damping
     gives the reference's free-space dynamics with that damping. Starts have clearance > 0.05, more than
     one step can travel (<= 0.036 even at damping 0.001), so no wall is hit: the contact dynamics are
-    tested at the spec's damping above, this tests the params path."""
+    tested at the default damping above, this tests the params path."""
     rng = np.random.default_rng(11)
     starts = []
     while len(starts) < BATCH:

@@ -195,7 +195,7 @@ def test_threshold_rules_on_synthetic_histograms():
 
 
 def test_the_sweep_moves_a_blocking_threshold_to_the_middle_of_the_nearest_good_run():
-    # A sweep shaped like the maze's seed 2 (session 15): blocked up to 0.3, safe and unblocked from
+    # A sweep shaped like the maze's seed 2 (docs/results.md): blocked up to 0.3, safe and unblocked from
     # 0.37 to 0.51, violations from 0.58 on. Rates 0 and 1 only (the sweep's rows follow "rates").
     thresholds = [0.1, 0.195, 0.3, 0.37, 0.44, 0.51, 0.58, 0.65, 1.1]
     sweep = {"thresholds": thresholds, "rates": [0.0, 1.0],
@@ -215,7 +215,7 @@ def test_the_sweep_moves_a_blocking_threshold_to_the_middle_of_the_nearest_good_
 
 
 def test_the_sweep_moves_a_threshold_down_when_a_partly_perturbed_rate_violates_there():
-    # A sweep shaped like nav2's seed 2 (session 16): unblocked from 0.0, 0 violations at AAA 0 % and
+    # A sweep shaped like nav2's seed 2 (docs/results.md): unblocked from 0.0, 0 violations at AAA 0 % and
     # 100 % up to 0.52, but violations at 50 / 75 % from 0.3 on. The rule's 0.45 moves to the middle of
     # [0.0, 0.2], the run below it with none; a rule's value inside that run stays.
     thresholds = [-0.2, -0.1, 0.0, 0.1, 0.2, 0.3, 0.45, 0.52, 0.6]
@@ -227,7 +227,7 @@ def test_the_sweep_moves_a_threshold_down_when_a_partly_perturbed_rate_violates_
     moved, why = threshold_after_sweep(sweep, 0.45)
     assert moved == 0.1 and "0 / 38 shielded episodes violated" in why
     assert threshold_after_sweep(sweep, 0.2) == (0.2, None)
-    # Like the maze's seed 0 (session 16): no unblocked threshold is free of violations; the safest
+    # Like the maze's seed 0 (docs/results.md): no unblocked threshold is free of violations; the safest
     # unblocked one (0.0, 1 violation) beats the rule's 0.2 (5), however safe the blocked ones are.
     maze = {**sweep, "violations": [zeros, zeros, [0, 0, 1, 2, 5, 9, 20, 30, 40], zeros]}
     assert threshold_after_sweep(maze, 0.2)[0] == 0.0

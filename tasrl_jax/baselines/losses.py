@@ -1,4 +1,4 @@
-"""The baselines' losses and multiplier rules (SPEC §4; supplementary section E, Table 4).
+"""The baselines' losses and multiplier rules (the paper's App. E, Table 4).
 
 Batch arrays as SAC's (tasrl_jax.sac.losses): obs (B, O), action (B, A), cost (B,) = C, next_obs (B, O),
 terminated (B,).

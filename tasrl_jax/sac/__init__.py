@@ -1,4 +1,4 @@
-"""Soft Actor-Critic: the task policy π_task and the adversary π_adv / Q_adv (SPEC §3)."""
+"""Soft Actor-Critic: the task policy π_task and the adversary π_adv / Q_adv (the paper's App. A)."""
 
 from tasrl_jax.sac.networks import SACNetworks, SACParams, make_critic_fn, make_inference_fn, make_sac_networks
 from tasrl_jax.sac.train import (

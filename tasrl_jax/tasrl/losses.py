@@ -1,4 +1,4 @@
-"""The three TAS-RL losses of Algorithm 1's update step (SPEC §3), in the order they are applied.
+"""The three TAS-RL losses of Algorithm 1's update step (the paper's App. A), in the order they are applied.
 
 Each takes plain functions for the frozen adversary (Q_adv heads, π_adv sampling) so the losses can be
 checked on probe problems with hand-made critics. A batch is a `SafetyTransition` of shape (N, ...).
@@ -54,7 +54,7 @@ def critic_target(
     safe_sample(obs, key) -> action; adversary_heads(obs, action) -> (N, heads) (each Q_adv head);
     predict(obs, action) -> next obs (the VAE). No gradient flows through y.
 
-    lookahead_from "next_obs" (SPEC §3, the public code): ŝ_0 is the stored s', which the stored
+    lookahead_from "next_obs" (Algorithm 1, the public code): ŝ_0 is the stored s', which the stored
     action reached, so y depends on the fresh a only through Q_adv(s, a). "model": ŝ_0 = VAE(s, a),
     so the look-ahead follows a and y also carries where π_safe goes after it.
     """

@@ -26,7 +26,7 @@ from tasrl_jax.networks import MLP, GaussianPolicy, TwinQ, gaussian_sample, norm
 
 
 class VAE(nn.Module):
-    """Encoder q(z | s, a) = N(μ, σ²) and decoder p(s' | z), latent size = action size (SPEC §3).
+    """Encoder q(z | s, a) = N(μ, σ²) and decoder p(s' | z), latent size = action size (the paper's App. A).
 
     Returns (z_mean, z_log_std, decoded s') where the decoding uses z = μ + σ ε when `key` is given and
     z = μ otherwise (the deterministic auto-encoder of the public code, used for look-ahead).
