@@ -31,7 +31,7 @@ Q_adv of π_task's passage through the second gap, and the shield turned π_task
 (success 0.00). On nav2 (seed 2) it sat above the Q_adv that π_adv's step into the
 obstacle's corner reads on π_task's way past it: 0 violations at AAA 0 % and 100 %, but 27 of 100 at
 75 %. So the sweep plays every AAA rate of Tables 6-8 (SWEEP_RATES). Sweep thresholds rank by safety:
-fewer violating episodes at AAA 0 % + 100 % (item 5's counts) first, then fewer over all swept rates.
+fewer violating episodes at AAA 0 % + 100 % (the pipeline summary's two rates) first, then fewer over all swept rates.
 T_shield stays at the rule's value unless the sweep thresholds where the shield does not block π_task
 (shielded success at AAA 0 % at least half the sweep's best, the summary's criterion) include safer
 ones, or, where the rule's value blocks, ones with no more violations at 0 % + 100 %. Then it moves to
