@@ -1,4 +1,5 @@
-# Maze (the paper's App. D.1, docs/maze.md): the Recovery RL maze, an MJX point robot through two wall gaps to (0.25, 0).
+# Maze (the paper's App. D.1, docs/maze.md): the Recovery RL maze, an MJX point robot through two wall
+# gaps to (0.25, 0).
 # Defaults are the paper's Table 3 and the public configs; every change from them says why.
 env: maze
 # 500 contact substeps per env step: the fused solver (envs_mjx.maze_solver) runs ~4k env steps/s on

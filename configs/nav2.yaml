@@ -1,7 +1,7 @@
-# Navigation 2 (the paper's App. D.1, docs/envs.md): one obstacle across the straight way to the goal. One section per learner;
-# shared keys at the top.
+# Navigation 2 (the paper's App. D.1, docs/envs.md): one obstacle across the straight way to the goal.
+# One section per learner; shared keys at the top.
 # Defaults are the paper's Table 3 and the public configs; every change from them says why. Measurements behind the
-# choices: docs/results.md ("SAC").
+# choices: docs/results.md ("Why the configs differ from the paper").
 env: nav2
 num_envs: 128        # parallel envs per seed, sized for a 2-core CPU (train.py --num-envs 256 works too)
 seed: 0
