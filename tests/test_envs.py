@@ -1,5 +1,9 @@
 """The rules of nav1 / nav2 (docs/envs.md), and the shared interface (fork, rollout, auto-reset)."""
 
+import subprocess
+import sys
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -395,3 +399,11 @@ def test_exploring_starts_cover_the_free_space_at_the_asked_share():
         envs_mjx.ExploringStarts(Line(), 0.5)
     with pytest.raises(ValueError, match=r"share must be in \[0, 1\], got 1.5"):
         envs_mjx.ExploringStarts(envs_mjx.make("nav1"), 1.5)
+
+
+def test_importing_the_envs_prints_nothing():
+    # mujoco-mjx prints "Failed to import warp" / "mujoco_warp" when its optional Warp backend is missing;
+    # envs_mjx drops those two lines (they read as errors and the envs do not use that backend).
+    result = subprocess.run([sys.executable, "-c", "import envs_mjx"], capture_output=True, text=True, check=True,
+                            cwd=str(Path(__file__).resolve().parent.parent))
+    assert "Failed to import" not in result.stdout + result.stderr, result.stdout + result.stderr
