@@ -15,19 +15,24 @@ the same tables.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
+from pathlib import Path
 
-from tasrl_jax import compilation_cache
+import envs_mjx
+from tasrl_jax import compilation_cache, distributed
+from tasrl_jax.agents import AGENT_RUN_DIRS, available_agents, load_agent
+from tasrl_jax.checkpoint import CheckpointError
+from tasrl_jax.config import SAFE_ACTIONS
+from tasrl_jax.perturb import MODES
+from tasrl_jax.reports import write_behaviour_pictures, write_results
+from tasrl_jax.runs import RunLayout, load_policy
+from tasrl_jax.sweeps import DEFAULT_FACTORS, DEFAULT_RATES, PLACES, SWEEPS, record_episodes, run_sweep
 
 
 def build_parser() -> argparse.ArgumentParser:
-    import envs_mjx
-    from tasrl_jax.config import SAFE_ACTIONS
-    from tasrl_jax.perturb import MODES
-    from tasrl_jax.sweeps import DEFAULT_FACTORS, DEFAULT_RATES, PLACES, SWEEPS
-
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--env", nargs="+", choices=envs_mjx.ENV_NAMES,
+    parser.add_argument("--env", nargs="+", choices=envs_mjx.env_names(),
                         help="env(s) to evaluate (default: nav1 nav2 for --sweep dynamics; required otherwise)")
     parser.add_argument("--sweep", choices=SWEEPS, help="which study to run")
     parser.add_argument("--runs", default="runs", help="folder holding <env>/<stage-or-algo>/ runs (default runs/)")
@@ -56,8 +61,6 @@ def build_parser() -> argparse.ArgumentParser:
                         help="also draw N episodes of π_task alone and shielded, unperturbed and perturbed")
     parser.add_argument("--render-mode", default="aaa", choices=MODES, help="perturbation in the pictures")
     parser.add_argument("--render-rate", type=float, default=0.5, help="its rate (default 0.5)")
-    from tasrl_jax import distributed
-
     distributed.add_device_arguments(parser)  # --devices N splits each grid point's episodes
     return parser
 
@@ -73,11 +76,6 @@ def main(argv: list[str] | None = None) -> int:
     if args.episodes < 1:
         parser.error(f"--episodes must be >= 1, got {args.episodes}")
 
-    from tasrl_jax import distributed
-    from tasrl_jax.checkpoint import CheckpointError
-    from tasrl_jax.reports import write_behaviour_pictures, write_results
-    from tasrl_jax.sweeps import run_sweep
-
     try:
         mesh = distributed.setup_devices(args)
         compilation_cache.enable_compilation_cache(args.compilation_cache)
@@ -87,6 +85,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         for env_name in envs:
             if args.sweep:
+                if args.algos is None and args.sweep != "threshold":
+                    _check_not_narrower(env_name, args.sweep, Path(args.out), Path(args.runs) / env_name)
                 result = run_sweep(args.sweep, env_name, args.runs, args.algos, args.modes, args.rates,
                                    args.factors, args.thresholds, places, args.episodes, args.seed, mesh=mesh,
                                    all_seeds=args.all_seeds, safe_action=args.safe_action)
@@ -104,22 +104,38 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def _check_not_narrower(env_name: str, sweep: str, out: Path, env_dir: Path) -> None:
+    """Without --algos, refuse to replace saved results with a table that lacks an algorithm they had
+    (a stage missing from the run folder would silently drop its row); --algos names a new set."""
+    saved = out / env_name / f"{sweep}.json"
+    if not saved.exists():
+        return
+    try:
+        before = set(json.loads(saved.read_text()).get("algos", {}))
+    except (ValueError, AttributeError):
+        return  # not a results file of ours: write_results replaces it
+    missing = sorted(before - set(available_agents(env_dir)))
+    if missing:
+        layout = RunLayout(env_dir)
+        lacking = {algo: [d for d in AGENT_RUN_DIRS[algo] if not layout.stage(d).is_dir()] for algo in missing
+                   if algo in AGENT_RUN_DIRS}
+        detail = "; ".join(f"{algo} needs {', '.join(str(layout.stage(d)) for d in dirs)}"
+                           for algo, dirs in lacking.items() if dirs)
+        raise ValueError(f"{saved} has {', '.join(missing)}, which {env_dir} can no longer evaluate"
+                         + (f" ({detail})" if detail else "") + "; pass --algos to write a table of the algorithms "
+                         "given, or --out another folder")
+
+
 def _render_cases(env_name: str, args):
     """(env, cases, out) for the pictures: π_task alone and shielded, without and with perturbation."""
-    from pathlib import Path
-
-    import envs_mjx
-    from tasrl_jax.agents import load_agent
-    from tasrl_jax.policy import load_policy
-    from tasrl_jax.sweeps import record_episodes
-
     if not 0.0 <= args.render_rate <= 1.0:
         raise ValueError(f"--render-rate {args.render_rate} is outside [0, 1]")
     env = envs_mjx.make(env_name)
     env_dir = Path(args.runs) / env_name
-    adversary = load_policy(env_dir / "adversary") if (env_dir / "adversary").is_dir() else None
-    if adversary is None:
-        raise FileNotFoundError(f"no {env_dir / 'adversary'}: train the pipeline first")
+    layout = RunLayout(env_dir)
+    if not layout.adversary.is_dir():
+        raise FileNotFoundError(f"no {layout.adversary}: train the pipeline first")
+    adversary = load_policy(layout.adversary)
     cases = []
     for name, label in (("sac", "pi_task alone"), ("tasrl", "shielded pi_task")):
         agent = load_agent(env_dir, name, safe_action=args.safe_action)

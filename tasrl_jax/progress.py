@@ -20,20 +20,16 @@ import csv
 import json
 import math
 import os
-from pathlib import Path
 import shutil
 import time
+from pathlib import Path
 from typing import Any, Iterable, Mapping
 
 from tensorboardX.event_file_writer import EventsWriter
 from tensorboardX.proto.event_pb2 import Event
 from tensorboardX.summary import scalar
 
-def _is_primary() -> bool:
-    from tasrl_jax.distributed import is_primary
-
-    return is_primary()
-
+from tasrl_jax.distributed import is_primary
 
 CSV_FILE = "metrics.csv"
 JSONL_FILE = "metrics.jsonl"
@@ -51,7 +47,7 @@ class MetricsWriter:
         self.jsonl_path = self.run_dir / JSONL_FILE
         self.step_key = step_key
         self.columns: list[str] | None = None
-        self.active = _is_primary()
+        self.active = is_primary()
         self.tensorboard_dir = self.run_dir / TENSORBOARD_DIR
         self._event_writers: dict[Any, EventsWriter] = {}
         if not self.active:
