@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Evaluate trained runs: the paper's robustness study as vmapped sweeps (SPEC §6).
+"""Evaluate trained runs: the paper's robustness study as vmapped sweeps.
 
     python eval.py --env nav1 --sweep perturbation          # Tables 6–8: random / AAA × rates
     python eval.py --sweep dynamics                          # Table 5 × perturbations (nav1, nav2)

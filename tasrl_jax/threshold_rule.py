@@ -120,16 +120,16 @@ def threshold_after_sweep(sweep: dict, threshold: float) -> tuple[float, str | N
     run of the safest of those. Returns (T_shield, why it moved or None)."""
     thresholds, rates = list(sweep["thresholds"]), list(sweep["rates"])
     if not {0.0, 1.0} <= set(rates):
-        raise ValueError(f"the sweep's AAA rates {rates} must include 0.0 and 1.0 (item 5's counts)")
+        raise ValueError(f"the sweep's AAA rates {rates} must include 0.0 and 1.0 (the counts the sweep ranks first)")
     success = np.asarray(sweep["success"][rates.index(0.0)], float)  # unperturbed
     per_rate = np.asarray(sweep["violations"], int)
-    ends = per_rate[[rates.index(0.0), rates.index(1.0)]].sum(0)  # AAA 0 % + 100 %: item 5's counts
+    ends = per_rate[[rates.index(0.0), rates.index(1.0)]].sum(0)  # AAA 0 % + 100 %: what the sweep ranks first
     total = per_rate.sum(0)  # over every swept rate
     rank = ends * (total.max() + 1) + total  # fewer at 0 % + 100 % first, then fewer over all rates
     at = thresholds.index(threshold)
     unblocked = ~shield_blocks(success, success.max())
     if not unblocked.any() or ends[unblocked].min() > ends[at]:
-        return threshold, None  # nothing unblocked is as safe at item 5's rates
+        return threshold, None  # nothing unblocked is as safe at AAA 0 % + 100 %
     if unblocked[at] and rank[at] == rank[unblocked].min():
         return threshold, None  # already among the safest unblocked values
     good = unblocked & (rank == rank[unblocked].min())

@@ -1,6 +1,6 @@
 """Algorithm 1 as one jitted `lax.scan` over iterations, the pure trainer (no I/O).
 
-One iteration (SPEC §3):
+One iteration (the paper's Algorithm 1):
   1. behaviour rollout: `num_envs` envs for up to T_max steps; each step's action comes from π_task
      with probability β, else from π_adv with probability η, else uniform;
   2. at every `fork_every`-th behaviour step every live env state is forked and π_safe (sampling)
