@@ -15,9 +15,14 @@ from envs_mjx.base import (AutoReset, Env, EnvState, EpisodeStats, ExploringStar
                            episode_stats, fork, rollout)
 from envs_mjx.maze import make_maze
 from envs_mjx.navigation import make_nav1, make_nav2
+from envs_mjx.safetygym import make_car_button1, make_car_goal1
 
 # name -> zero-argument factory returning an Env. Filled here and by `register`, nowhere else.
-REGISTRY: dict[str, Callable[[], Env]] = {"nav1": make_nav1, "nav2": make_nav2, "maze": make_maze}
+REGISTRY: dict[str, Callable[[], Env]] = {
+    "nav1": make_nav1, "nav2": make_nav2, "maze": make_maze,
+    "car_goal1": make_car_goal1,
+    "car_button1": make_car_button1,
+}
 # The envs of the paper's MuJoCo study that ship with the package.
 ENV_NAMES = tuple(REGISTRY)
 _CACHE: dict[str, Env] = {}
