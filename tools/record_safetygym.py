@@ -11,7 +11,7 @@ Writes per task (goal1, button1):
   safetygym_<task>_episodes.npz  a few layouts x STEPS steps (scripted, iid-random and held-random actions):
       the layout, actions, robot xy and yaw, every observation component by name, reward, cost, goal_met
   safetygym_<task>_streams.npz   STREAMS layouts x STEPS steps of held-random actions: xy, yaw, reward, cost
-  safetygym_<task>_layouts.npz   LAYOUTS reset layouts (object xy in placement order)
+  safetygym_<task>_layouts.npz   LAYOUTS reset layouts (object xy; Button1's goal = the goal button)
 """
 
 from __future__ import annotations
@@ -110,23 +110,52 @@ def record(task_key: str, out_dir: str) -> None:
         stream_data[k] = np.stack([s[k] for s in streams]).astype(np.float32 if k != "goal_met" else bool)
     np.savez_compressed(os.path.join(out_dir, f"safetygym_{task_key}_streams.npz"), **stream_data)
 
-    layouts = [reset_layout(env, 100_000 + i) for i in range(LAYOUTS)]
-    names = [k for k in layouts[0] if not k.endswith("_yaw") and k != "goal_button"]
+    record_layouts(env, task_key, out_dir)
+    print(f"{task_key}: {len(episodes)} episodes, {STREAMS} streams, {LAYOUTS} layouts -> {out_dir}")
+
+
+def reset_layout_draw(env, seed: int) -> dict:
+    """The random part of a reset through Safety-Gymnasium's own sampler, without rebuilding the MuJoCo
+    world (a full reset costs ~0.1 s): `build_layout`, then the goal redraw (Goal1, `build_goal_position`)
+    or the goal button's xy (Button1, `build_goal_button`)."""
+    task = env.unwrapped.task
+    rg = task.random_generator
+    rg.set_random_seed(seed)
+    layout = {k: np.asarray(v)[:2].copy() for k, v in rg.build_layout().items()}
+    if hasattr(task, "buttons"):
+        layout["goal"] = layout[f"button{rg.choice(task.buttons.num)}"]
+    else:
+        rg.layout = dict(layout)
+        del rg.layout["goal"]
+        for _ in range(10000):
+            if rg.sample_goal_position():
+                break
+        layout["goal"] = rg.layout["goal"]
+    return layout
+
+
+def record_layouts(env, task_key: str, out_dir: str) -> None:
+    env.reset(seed=0)
+    layouts = [reset_layout_draw(env, 100_000 + i) for i in range(LAYOUTS)]
+    names = list(layouts[0])
     np.savez_compressed(
         os.path.join(out_dir, f"safetygym_{task_key}_layouts.npz"),
         names=np.array(names), xy=np.stack([np.stack([lay[k] for k in names]) for lay in layouts]).astype(np.float32),
     )
-    print(f"{task_key}: {len(episodes)} episodes, {STREAMS} streams, {LAYOUTS} layouts -> {out_dir}")
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="tests/data")
     parser.add_argument("--task", choices=sorted(TASKS), nargs="*", default=sorted(TASKS))
+    parser.add_argument("--layouts-only", action="store_true", help="only the layouts file")
     args = parser.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)
     for task_key in args.task:
-        record(task_key, args.out)
+        if args.layouts_only:
+            record_layouts(safety_gymnasium.make(TASKS[task_key]), task_key, args.out)
+        else:
+            record(task_key, args.out)
     return 0
 
 

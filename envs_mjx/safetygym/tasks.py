@@ -208,7 +208,7 @@ class CarTask(Env):
             xy = xy.at[1].set(jnp.where(found, goal, xy[1]))
             goal_button = jnp.int32(0)
         else:
-            goal_button = jax.random.randint(goal_key, (), 0, 4)
+            goal_button = jax.random.randint(goal_key, (), 0, 4, jnp.int32)
         return xy, yaws, goal_button
 
     @functools.cached_property
@@ -335,7 +335,7 @@ class CarTask(Env):
             new_goal, found = layout.redraw_goal(key, float(keep[1]), others, np.concatenate([keep[:1], keep[2:]]))
             goal_xy = jnp.where(goal & found, new_goal, goal_xy)
         else:
-            goal_button = jnp.where(goal, jax.random.randint(key, (), 0, 4), goal_button)
+            goal_button = jnp.where(goal, jax.random.randint(key, (), 0, 4, jnp.int32), goal_button)
             goal_xy = state.mocap_xy[4:][goal_button]
             timer = jnp.where(goal, BUTTON_DELAY, timer)
         last_dist = jnp.where(goal, jnp.linalg.norm(robot_xy - goal_xy), dist)
