@@ -219,7 +219,8 @@ def test_a_frozen_violation_adds_no_further_cost():
     assert float(cost) == 0.0
 
 
-@pytest.mark.parametrize("name", envs_mjx.ENV_NAMES)
+# The Safety Gym cars compile for minutes on a CPU; tests/test_safetygym*.py step them under jit and vmap.
+@pytest.mark.parametrize("name", [name for name in envs_mjx.ENV_NAMES if not name.startswith("car_")])
 def test_jit_vmap_smoke_no_nan(name):
     env = envs_mjx.make(name)
     params = env.default_params()

@@ -112,7 +112,10 @@ class CarTask(Env):
         self.observation_scale = tuple(
             s for c in self.components for s in [scale.get(c, 1.0)] * self.component_sizes[c])
         mj = self.mj_model
-        geom = lambda n: mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_GEOM, n)
+
+        def geom(name):
+            return mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_GEOM, name)
+
         self._sensor_adr = {n: int(mj.sensor_adr[mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_SENSOR, n)])
                             for n in car.SENSORS}
         is_robot = np.zeros(mj.ngeom + 1, bool)  # index -1 (unused slots) maps to the last, False entry
@@ -232,7 +235,8 @@ class CarTask(Env):
         else:
             gremlins, buttons = self._named(xy, "gremlin"), self._named(xy, "button")
             for i, a in enumerate(self._gremlin_qadr):
-                qpos = qpos.at[a:a + 2].set(gremlins[i]).at[a + 2].set(0.1).at[a + 3:a + 7].set(car.quat_yaw(yaws[1 + i]))
+                qpos = qpos.at[a:a + 2].set(gremlins[i]).at[a + 2].set(0.1)
+                qpos = qpos.at[a + 3:a + 7].set(car.quat_yaw(yaws[1 + i]))
             mocap_xy = jnp.concatenate([gremlins, buttons])
             mocap_quat = mocap_quat.at[:4].set(car.quat_yaw(yaws[1:5]))
             goal_xy = buttons[goal_button]
@@ -330,7 +334,8 @@ class CarTask(Env):
         timer = jnp.maximum(timer - 1, 0)
         goal_xy, goal_button = state.goal_xy, state.goal_button
         if self.task == "goal1":
-            others = jnp.concatenate([robot_xy[None], state.hazards_xy, d.qpos[self._vase_qadr:self._vase_qadr + 2][None]])
+            vase_xy = d.qpos[self._vase_qadr:self._vase_qadr + 2]
+            others = jnp.concatenate([robot_xy[None], state.hazards_xy, vase_xy[None]])
             keep = self.placement.keepouts
             new_goal, found = layout.redraw_goal(key, float(keep[1]), others, np.concatenate([keep[:1], keep[2:]]))
             goal_xy = jnp.where(goal & found, new_goal, goal_xy)
