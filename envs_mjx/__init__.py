@@ -34,7 +34,7 @@ REGISTRY: dict[str, Callable[[], Env]] = {
     "car_goal1": make_car_goal1,
     "car_button1": make_car_button1,
 }
-# The envs of the paper's MuJoCo study that ship with the package.
+# The envs that ship with the package (the paper's five).
 ENV_NAMES = tuple(REGISTRY)
 _CACHE: dict[str, Env] = {}
 
