@@ -32,10 +32,11 @@ import envs_mjx
 from tasrl_jax import ahead, compilation_cache, distributed, summary, threshold
 from tasrl_jax.baselines import run_baseline
 from tasrl_jax.checkpoint import CheckpointError, latest_step, load_config_dict
-from tasrl_jax.config import BASELINE_ALGORITHMS, CONFIG_DIR, Config, ConfigError, config_to_dict, load_config
+from tasrl_jax.config import BASELINE_ALGORITHMS, CONFIG_DIR, ONPOLICY_ALGORITHMS, Config, ConfigError, config_to_dict, load_config
 from tasrl_jax.driver import (REPORTING_KEYS, ConfigChangedError, Interrupted, NonFiniteError, ResumeError,
                               config_differences)
 from tasrl_jax.runs import RunLayout, load_policy, read_threshold
+from tasrl_jax.onpolicy.train import run_onpolicy
 from tasrl_jax.sac import run_sac
 from tasrl_jax.sac.train import ahead_builders as sac_builders
 from tasrl_jax.tasrl.train import ahead_builders as safety_builders
@@ -171,10 +172,17 @@ def _baseline(algo: str):
     return run
 
 
+def _onpolicy(algo: str):
+    def run(config: Config, layout: RunLayout, resume: bool, mesh=None, force_config: bool = False):
+        return run_onpolicy(config, algo, layout.stage(algo), resume=resume, mesh=mesh, force_config=force_config)
+
+    return run
+
+
 def _all_algos(config: Config, layout: RunLayout, resume: bool, mesh=None, force_config: bool = False):
     """SAC and every baseline; a finished run folder is reused, an interrupted one resumed."""
     for algo, run in ALGOS.items():
-        if algo == "all":
+        if algo == "all" or algo in ONPOLICY_ALGORITHMS:
             continue
         folder = "task" if algo == "sac" else algo
         if layout.finished(folder):
@@ -185,8 +193,10 @@ def _all_algos(config: Config, layout: RunLayout, resume: bool, mesh=None, force
             force_config=force_config)
 
 
-# --algo: "tasrl" runs --stage; the others are the paper's baselines; "sac" is π_task alone (task/).
-ALGOS = {"sac": _sac_stage("task"), **{algo: _baseline(algo) for algo in BASELINE_ALGORITHMS}, "all": _all_algos}
+# --algo: "tasrl" runs --stage; the others are the paper's baselines ("sac" is π_task alone, task/; "all"
+# trains SAC and the six MuJoCo-study baselines) and the on-policy learners of its Safety Gym study.
+ALGOS = {"sac": _sac_stage("task"), **{algo: _baseline(algo) for algo in BASELINE_ALGORITHMS},
+         **{algo: _onpolicy(algo) for algo in ONPOLICY_ALGORITHMS}, "all": _all_algos}
 DEFAULT_ALGO = "tasrl"
 
 

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 
 from tasrl_jax import checkpoint as ckpt
 from tasrl_jax.baselines.trainer import make_act_fns
-from tasrl_jax.config import BASELINE_ALGORITHMS
+from tasrl_jax.config import BASELINE_ALGORITHMS, ONPOLICY_ALGORITHMS
 from tasrl_jax.runs import RunLayout, load_baseline, load_policy, load_shield
 from tasrl_jax.shield import check_safe_action
 
@@ -116,14 +116,26 @@ def _load_baseline_agent(algo: str, env_dir: Path, seed_index: int | None = None
     )
 
 
-# name -> loader(env_dir, seed_index) -> Agent: TAS-RL, SAC (π_task alone) and every baseline.
+def _load_onpolicy_agent(algo: str, env_dir: Path, seed_index: int | None = None) -> Agent:
+    """TRPO / CPO / PPO-Lag: the clipped mean of its Gaussian policy, no correction layer."""
+    policy = load_policy(RunLayout(env_dir).stage(algo), seed_index=0 if seed_index is None else seed_index)
+    act = policy.apply_fn
+    return Agent(name=algo, propose=lambda params, obs, key: act(params, obs, None), correct=None,
+                 params=policy.params, env_name=policy.env_name,
+                 info={algo: str(policy.path), "iteration": policy.iteration, "seed_index": policy.seed_index})
+
+
+# name -> loader(env_dir, seed_index) -> Agent: TAS-RL, SAC (π_task alone), every baseline and the
+# on-policy learners.
 AGENT_LOADERS: dict[str, Callable[..., Agent]] = {
     "tasrl": _load_tasrl_agent, "sac": _load_sac_agent,
     **{algo: partial(_load_baseline_agent, algo) for algo in BASELINE_ALGORITHMS},
+    **{algo: partial(_load_onpolicy_agent, algo) for algo in ONPOLICY_ALGORITHMS},
 }
 # Where each agent's own run lives under runs/<env>/ (for "which algorithms exist" listings).
 AGENT_RUN_DIRS: dict[str, tuple[str, ...]] = {
-    "tasrl": ("task", "adversary", "safety"), "sac": ("task",), **{algo: (algo,) for algo in BASELINE_ALGORITHMS},
+    "tasrl": ("task", "adversary", "safety"), "sac": ("task",),
+    **{algo: (algo,) for algo in BASELINE_ALGORITHMS + ONPOLICY_ALGORITHMS},
 }
 
 

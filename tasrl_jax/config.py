@@ -25,6 +25,7 @@ import envs_mjx
 from tasrl_jax.config_io import (ConfigError, _check_choice, _check_positive, _check_range, apply_overrides,
                                  from_dict, read_yaml)
 from tasrl_jax.config_io import config_to_dict  # noqa: F401  (part of this module's API: config.json)
+from tasrl_jax.onpolicy.config import ONPOLICY_ALGORITHMS, OnPolicyConfig
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 ACTIVATIONS = ("relu", "tanh", "elu", "gelu", "swish")
@@ -327,12 +328,19 @@ class Config:
     adversary: SACConfig = SACConfig(objective="cost", hidden_sizes=(512, 512), lr=3e-4)
     safety: SafetyConfig = SafetyConfig()
     baselines: BaselinesConfig = BaselinesConfig()
+    # The on-policy learners (train.py --algo trpo|cpo|ppo_lag); CPO with the TAS-RL code's trust region.
+    trpo: OnPolicyConfig = OnPolicyConfig(algo="trpo")
+    cpo: OnPolicyConfig = OnPolicyConfig(algo="cpo", max_kl=0.001, damping=0.01)
+    ppo_lag: OnPolicyConfig = OnPolicyConfig(algo="ppo_lag")
 
     def __post_init__(self):
         _check_choice("env", self.env, envs_mjx.env_names())
         _check_positive("num_envs", self.num_envs)
         _check_positive("seed", self.seed, allow_zero=True)
         _check_positive("num_seeds", self.num_seeds)
+        for name in ONPOLICY_ALGORITHMS:
+            if getattr(self, name).algo != name:
+                raise ConfigError(f"{name}.algo", f"the {name} section trains {name}, got {getattr(self, name).algo!r}")
         for name in ("task", "adversary"):
             section = getattr(self, name)
             envs = self.envs_of(name)

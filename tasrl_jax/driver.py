@@ -23,7 +23,7 @@ import numpy as np
 
 from tasrl_jax import checkpoint as ckpt
 from tasrl_jax import distributed
-from tasrl_jax.config import Config, config_to_dict
+from tasrl_jax.config_io import config_to_dict
 from tasrl_jax.progress import MetricsWriter
 
 EVAL_FILE = "eval.json"  # in a stage folder: the closing evaluation, written last (the stage finished)
@@ -74,8 +74,10 @@ def stop_requests():
             signal.signal(number, handler)
 
 
-def seed_keys(config: Config) -> tuple[jax.Array, jax.Array]:
-    """(train keys (num_seeds, 2), eval root key): each seed its own key split from config.seed."""
+def seed_keys(config: Any) -> tuple[jax.Array, jax.Array]:
+    """(train keys (num_seeds, 2), eval root key): each seed its own key split from config.seed.
+    (The driver reads a tasrl_jax.config.Config by its fields only, so the schema can name learners
+    whose stages use this driver.)"""
     train_root, eval_root = jax.random.split(jax.random.PRNGKey(config.seed))
     return jax.random.split(train_root, config.num_seeds), eval_root
 
@@ -95,7 +97,7 @@ class RunnerLayout:
     split: str  # "seeds" | "envs"
 
     @staticmethod
-    def choose(config: Config, mesh: Any, num_seeds: int | None = None) -> "RunnerLayout | None":
+    def choose(config: Any, mesh: Any, num_seeds: int | None = None) -> "RunnerLayout | None":
         """None for one device; "seeds" if the seeds vmapped (num_seeds, default config.num_seeds)
         divide evenly, else "envs" (DeviceError if neither)."""
         n = distributed.mesh_size(mesh)
@@ -184,7 +186,7 @@ class ConfigChangedError(ValueError):
     """A finished stage would be reused with a config that differs from the one it was trained with."""
 
 
-def config_differences(saved: dict, config: Config, sections: tuple[str, ...], allowed=()) -> list[str]:
+def config_differences(saved: dict, config: Any, sections: tuple[str, ...], allowed=()) -> list[str]:
     """'key: old -> new' for every shared key (env, num_envs, seed, num_seeds) and every key of
     `sections` (except `allowed`) where the saved config.json's config and `config` differ."""
     old, new = saved.get("config", {}), config_to_dict(config)
@@ -197,7 +199,7 @@ def config_differences(saved: dict, config: Config, sections: tuple[str, ...], a
     return differences
 
 
-def check_resume_config(saved: dict, config: Config, stage: str, run_dir: Path, learner: str,
+def check_resume_config(saved: dict, config: Any, stage: str, run_dir: Path, learner: str,
                         sections: tuple[str, ...]) -> None:
     """ResumeError unless `saved` (config.json) is a `learner`/`stage` run whose config agrees with
     `config` in the shared keys and every key of `sections` except RESUMABLE_CHANGES."""
@@ -297,7 +299,7 @@ class StageLoop:
     Metrics of a chunk lead with a seed axis: (seeds, n) per key.
     """
 
-    def __init__(self, label: str, run_dir: Path, record: dict, config: Config, cadence: Cadence,
+    def __init__(self, label: str, run_dir: Path, record: dict, config: Any, cadence: Cadence,
                  loss_keys: tuple[str, ...], finite_keys: tuple[str, ...] = (), resume_sections: tuple[str, ...] = (),
                  log: Callable[[str], None] = print):
         self.label, self.run_dir, self.record, self.config, self.cadence = label, Path(run_dir), record, config, cadence

@@ -35,6 +35,9 @@ from tasrl_jax.baselines.trainer import LEARNER as BASELINE_LEARNER
 from tasrl_jax.baselines.trainer import BaselineParams, BaselineTrainer, make_baseline_trainer, params_of_state
 from tasrl_jax.config import BASELINE_ALGORITHMS, Config, config_from_json_dict
 from tasrl_jax.driver import EVAL_FILE
+from tasrl_jax.onpolicy import make_onpolicy_trainer
+from tasrl_jax.onpolicy import make_inference_fn as onpolicy_inference_fn
+from tasrl_jax.onpolicy.train import LEARNER as ONPOLICY_LEARNER
 from tasrl_jax.sac.networks import SACParams, make_critic_fn, make_inference_fn, make_sac_networks
 from tasrl_jax.shield import Shield, make_shield_fn
 from tasrl_jax.tasrl.networks import SafetyNetworks, SafetyParams
@@ -259,8 +262,30 @@ def _load_baseline_policy(path: Path, saved: dict, seed_index: int, step: int | 
     return sac_policy(trainer.networks, params, config, config.task, BASELINE_LEARNER, algo, path, seed_index, meta)
 
 
+def _load_onpolicy(path: Path, saved: dict, seed_index: int, step: int | None) -> Policy:
+    """π of a TRPO / CPO / PPO-Lag run (its running observation statistics inside the params; no critic
+    of actions: the value nets are of states)."""
+    _, config = load_run_config(path)
+    algo = saved.get("algo")
+    if not 0 <= seed_index < config.num_seeds:
+        raise IndexError(f"seed_index {seed_index} out of range: {path} holds {config.num_seeds} seed(s)")
+    trainer = make_onpolicy_trainer(getattr(config, algo), envs_mjx.make(config.env))
+    one = jax.eval_shape(lambda key: trainer.policy_params(trainer.init(key)), jax.random.PRNGKey(0))
+    stacked = jax.tree.map(lambda x: jax.ShapeDtypeStruct((config.num_seeds,) + x.shape, x.dtype), one)
+    params = ckpt.restore_checkpoint(path, {"params": stacked}, step=step)["params"]
+    params = jax.tree.map(lambda x: jnp.asarray(x[seed_index]), params)
+    meta = ckpt.read_meta(path, step)
+    networks = trainer.networks
+    return Policy(apply_fn=onpolicy_inference_fn(networks), critic_fn=None, params=params,
+                  config=config, section_config=getattr(config, algo), learner=ONPOLICY_LEARNER, stage=algo,
+                  env_name=config.env, path=path, seed_index=seed_index,
+                  iteration=int(meta.get("iteration", meta["step"])), env_steps=int(meta.get("env_steps", -1)),
+                  action_low=tuple(networks.action_low), action_high=tuple(networks.action_high), networks=networks)
+
+
 # learner name (config.json "learner") -> loader(path, saved_config_json, seed_index, step) -> Policy
-POLICY_LOADERS: dict[str, Callable[..., Policy]] = {"sac": _load_sac, BASELINE_LEARNER: _load_baseline_policy}
+POLICY_LOADERS: dict[str, Callable[..., Policy]] = {"sac": _load_sac, BASELINE_LEARNER: _load_baseline_policy,
+                                                    ONPOLICY_LEARNER: _load_onpolicy}
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
