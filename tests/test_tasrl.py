@@ -153,7 +153,7 @@ def test_mix_actions_frequencies():
 
 def test_shield_switches_strictly_above_the_threshold():
     task, safe = jnp.zeros((3, 2)), jnp.ones((3, 2))
-    action, used = shield_action(task, safe, jnp.array([0.79, 0.8, 0.81]), 0.8)
+    action, used = shield_action(task, safe, jnp.array([0.79, 0.8, 0.81]), 0.8, low=-1.0, high=1.0)
     np.testing.assert_array_equal(used, [False, False, True])
     np.testing.assert_array_equal(action[:, 0], [0, 0, 1])
 
