@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import argparse
 import os
-import tempfile
+import secrets
 
 import matplotlib
 
@@ -73,18 +73,37 @@ def draw(env, ax=None, positions=None, valid=None, shielded=None, title=None):
 
 
 def save_figure(fig, path: str) -> None:
-    """Write a figure atomically (a crash never leaves a half-written PNG)."""
+    """Write a figure atomically (a crash never leaves a half-written PNG, a failure no temporary file).
+
+    The temporary file is made with O_EXCL and mode 0666, so the umask sets its mode (0644 by default;
+    tempfile.mkstemp would make it 0600, unreadable to others on a shared machine).
+    """
     directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".png", dir=directory)
-    os.close(fd)
+    tmp = os.path.join(directory, f".{os.path.basename(path)}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
     try:
-        fig.savefig(tmp, dpi=150, bbox_inches="tight")
+        os.makedirs(directory, exist_ok=True)
+        with os.fdopen(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666), "wb") as handle:
+            fig.savefig(handle, format="png", dpi=150, bbox_inches="tight")
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)
-    plt.close(fig)
+        plt.close(fig)
+
+
+def _check_trajectories(path: str, arrays: dict) -> str | None:
+    """Why the arrays of a trajectories file cannot be drawn, or None: positions (N, T, 2) of finite
+    numbers, valid and shielded (N, T)."""
+    positions = arrays["positions"]
+    if positions.ndim != 3 or positions.shape[-1] != 2:
+        return f"{path}: 'positions' must have shape (N, T, 2), got {positions.shape}"
+    if not np.issubdtype(positions.dtype, np.number):
+        return f"{path}: 'positions' must be numbers, got dtype {positions.dtype}"
+    for name in ("valid", "shielded"):
+        if name in arrays and arrays[name].shape != positions.shape[:2]:
+            expected, got = positions.shape[:2], arrays[name].shape
+            return f"{path}: '{name}' must have shape {expected} (N, T of 'positions'), got {got}"
+    return None
 
 
 def main(argv=None) -> None:
@@ -98,13 +117,24 @@ def main(argv=None) -> None:
     if args.trajectories:
         if not os.path.exists(args.trajectories):
             parser.error(f"trajectories file not found: {args.trajectories}")
-        data = np.load(args.trajectories)
-        if "positions" not in data:
-            parser.error(f"{args.trajectories} has no 'positions' array (keys: {', '.join(data.files)})")
-        kwargs = {k: data[k] for k in ("positions", "valid", "shielded") if k in data}
+        try:
+            data = np.load(args.trajectories, allow_pickle=False)
+            if not hasattr(data, "files"):
+                parser.error(f"{args.trajectories} is a single array, not an .npz with 'positions' (N, T, 2)")
+            if "positions" not in data:
+                parser.error(f"{args.trajectories} has no 'positions' array (keys: {', '.join(data.files)})")
+            kwargs = {k: data[k] for k in ("positions", "valid", "shielded") if k in data}
+        except (OSError, ValueError, EOFError) as error:  # not an npz, truncated, or object arrays
+            parser.error(f"cannot read {args.trajectories} as an .npz: {error}")
+        problem = _check_trajectories(args.trajectories, kwargs)
+        if problem:
+            parser.error(problem)
     ax = draw(env, **kwargs)
     out = args.out or f"{args.env}.png"
-    save_figure(ax.figure, out)
+    try:
+        save_figure(ax.figure, out)
+    except OSError as error:
+        parser.exit(1, f"render: cannot write {out}: {error.strerror or error}\n")
     print(f"wrote {out}")
 
 

@@ -6,7 +6,7 @@ Layout of a run folder:
     run_dir/checkpoints/00000200/           one complete checkpoint (step 200)
         <item>/                             one orbax pytree per item (e.g. "state", "params")
         config.json                         the same config, so a checkpoint folder stands alone
-        meta.json                           step + metadata; written last
+        meta.json                           step, metadata, SHA-256 of every item file; written last
     run_dir/checkpoints/.tmp-...            a save in progress (or one killed mid-save): ignored
 
     save_checkpoint(run_dir, step, {"state": runner, "params": params}, config=cfg_dict, metadata={})
@@ -18,6 +18,11 @@ Atomicity: a checkpoint is written into a hidden temporary folder, then moved in
 leaves either the previous checkpoints only or the new one complete; `latest_step` only lists folders
 whose meta.json exists. Older checkpoints are deleted only after the new one is in place.
 
+Integrity: meta.json records the SHA-256 of every file of every item ("checksums": {"<item>/<path>":
+hex}); `restore_checkpoint` verifies the files of the items it reads first, so a weight file changed
+on disk (even with its size unchanged) is a CheckpointError naming the file, never silently loaded
+weights. Checkpoints saved before checksums were recorded have no "checksums" key and load unverified.
+
 Several devices / processes (tasrl_jax.distributed): what is saved is a whole host copy (arrays split
 over devices are gathered first), written by process 0 only, so a checkpoint does not depend on the
 device count; restored arrays land on one local device and the caller places them on its mesh.
@@ -25,6 +30,7 @@ device count; restored arrays land on one local device and the caller places the
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
@@ -35,7 +41,7 @@ from typing import Any, Mapping
 import jax
 import numpy as np
 
-from tasrl_jax import distributed
+from tasrl_jax import atomic, distributed
 
 CHECKPOINTS = "checkpoints"
 CONFIG_FILE = "config.json"
@@ -61,18 +67,12 @@ def _checkpointer():
 
 # --- JSON --------------------------------------------------------------------------------------
 def write_json_atomic(path: str | Path, data: Any) -> None:
-    """Write `data` as JSON to `path` via a temporary file and os.replace (never a half-written file).
+    """Write `data` as JSON to `path` via a temporary file and os.replace (never a half-written file;
+    mode from the umask; a failed write leaves no temp file and raises atomic.OutputError naming `path`).
     Only process 0 writes (the others return at once)."""
     if not distributed.is_primary():
         return
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "w") as handle:
-        json.dump(data, handle, indent=2, sort_keys=True, default=_json_default)
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(tmp, path)
+    atomic.write_atomic(path, lambda handle: json.dump(data, handle, indent=2, sort_keys=True, default=_json_default))
 
 
 def _json_default(value):
@@ -87,10 +87,21 @@ def read_json(path: str | Path) -> Any:
     if not path.is_file():
         raise CheckpointError(f"missing file {path}")
     try:
-        with open(path) as handle:
+        with open(path, encoding="utf-8") as handle:
             return json.load(handle)
     except (json.JSONDecodeError, UnicodeDecodeError) as error:
         raise CheckpointError(f"corrupt JSON in {path}: {error}") from None
+    except OSError as error:
+        raise CheckpointError(f"cannot read {path}: {error.strerror or error}") from None
+
+
+def read_json_object(path: str | Path) -> dict:
+    """read_json for files that must hold a JSON object (config.json, meta.json)."""
+    data = read_json(path)
+    if not isinstance(data, dict):
+        raise CheckpointError(f"corrupt {Path(path).name} in {Path(path).parent}: expected a JSON object, "
+                              f"got {type(data).__name__}")
+    return data
 
 
 def save_config(run_dir: str | Path, config: Mapping) -> None:
@@ -98,7 +109,7 @@ def save_config(run_dir: str | Path, config: Mapping) -> None:
 
 
 def load_config_dict(run_dir: str | Path) -> dict:
-    return read_json(Path(run_dir) / CONFIG_FILE)
+    return read_json_object(Path(run_dir) / CONFIG_FILE)
 
 
 # --- checkpoints ---------------------------------------------------------------------------------
@@ -163,7 +174,9 @@ def save_checkpoint(
     if config is not None:
         write_json_atomic(tmp / CONFIG_FILE, dict(config))
     # meta.json last: a folder without it is never listed as a checkpoint.
-    write_json_atomic(tmp / META_FILE, {"step": step, "items": sorted(items), **dict(metadata or {})})
+    checksums = {key: digest for name in items for key, digest in _item_checksums(tmp, name).items()}
+    meta = {"step": step, "items": sorted(items), **dict(metadata or {}), "checksums": checksums}
+    write_json_atomic(tmp / META_FILE, meta)
     if final.exists():
         old = root / f"{_OLD_PREFIX}{step:08d}-{os.getpid()}-{time.time_ns()}"
         os.rename(final, old)
@@ -198,9 +211,43 @@ def _remove_stale(root: Path) -> None:
             shutil.rmtree(child, ignore_errors=True)
 
 
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _item_checksums(folder: Path, name: str) -> dict[str, str]:
+    """{"<name>/<relative path>": SHA-256} of every file of item `name` in checkpoint `folder`."""
+    files = sorted(path for path in (folder / name).rglob("*") if path.is_file())
+    return {path.relative_to(folder).as_posix(): _sha256(path) for path in files}
+
+
+def verify_item(folder: Path, name: str, meta: Mapping) -> None:
+    """Check the files of item `name` against meta.json's checksums; CheckpointError naming the first file
+    that is missing or differs. A checkpoint without checksums (saved by an older version) passes."""
+    recorded = meta.get("checksums")
+    if recorded is None:
+        return
+    if not isinstance(recorded, dict):
+        raise CheckpointError(f"corrupt {folder / META_FILE}: 'checksums' is not a mapping")
+    for key, expected in sorted(recorded.items()):
+        if not key.startswith(f"{name}/"):
+            continue
+        path = folder / key
+        if not path.is_file():
+            raise CheckpointError(f"checkpoint file {path} is missing (listed in {folder / META_FILE})")
+        actual = _sha256(path)
+        if actual != expected:
+            raise CheckpointError(f"checkpoint file {path} is corrupt: its SHA-256 {actual[:16]}… differs from "
+                                  f"{expected[:16]}… recorded in {folder / META_FILE}")
+
+
 def read_meta(run_dir: str | Path, step: int | None = None) -> dict:
     step = _resolve_step(run_dir, step)
-    return read_json(checkpoint_dir(run_dir, step) / META_FILE)
+    return read_json_object(checkpoint_dir(run_dir, step) / META_FILE)
 
 
 def _dtype(x):
@@ -226,15 +273,18 @@ def restore_checkpoint(
     """Restore the items named in `targets` of checkpoint `step` (default: the latest).
 
     Each target is a pytree of arrays or jax.ShapeDtypeStruct that fixes the structure, shapes and
-    dtypes; a checkpoint that does not match raises CheckpointError naming the folder.
+    dtypes; a checkpoint that does not match, or whose files differ from the checksums in its meta.json,
+    raises CheckpointError naming the folder or file.
     """
     step = _resolve_step(run_dir, step)
     folder = checkpoint_dir(run_dir, step)
+    meta = read_meta(run_dir, step)
     restored = {}
     for name, target in targets.items():
         path = folder / name
         if not path.is_dir():
             raise CheckpointError(f"checkpoint {folder} has no item {name!r}")
+        verify_item(folder, name, meta)
         # Several processes: onto this process's first device (orbax's default may be another's).
         local = jax.sharding.SingleDeviceSharding(jax.local_devices()[0]) if jax.process_count() > 1 else None
         abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), _dtype(x), sharding=local), target)

@@ -44,6 +44,15 @@ def normalise(obs: jax.Array, observation_scale: Sequence[float] | None) -> jax.
     return obs / jnp.asarray(observation_scale, obs.dtype)
 
 
+def check_last_axis(x, size: int, what: str):
+    """x itself if its last axis has `size` entries; else a ValueError naming the shape and the expected
+    one (a Python check on the static shape, so it costs nothing inside jit)."""
+    shape = tuple(jnp.shape(x))
+    if not shape or shape[-1] != size:
+        raise ValueError(f"{what} must have shape (..., {size}), got {shape}")
+    return x
+
+
 def activation_fn(name: str) -> Callable:
     if name not in ACTIVATIONS:
         raise ValueError(f"unknown activation {name!r}; choose one of {', '.join(ACTIVATIONS)}")

@@ -19,6 +19,7 @@ import os
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
+from tasrl_jax.atomic import output_error
 from tasrl_jax.distributed import is_primary
 
 CSV_FILE = "metrics.csv"
@@ -59,7 +60,7 @@ class MetricsWriter:
                     except json.JSONDecodeError:
                         continue  # a line cut short by a kill
                     if row.get(self.step_key, math.inf) <= last_step:
-                        kept.append(row)
+                        kept.append({k: (math.nan if v is None else v) for k, v in row.items()})  # CSV: nan
         for path in (self.csv_path, self.jsonl_path):
             if path.exists():
                 path.unlink()
@@ -78,18 +79,29 @@ class MetricsWriter:
                 extra = sorted(set(row) - set(self.columns))
                 raise ValueError(f"metrics row keys differ from the columns: missing {missing}, extra {extra}")
         new_file = not self.csv_path.exists()
-        with open(self.csv_path, "a", newline="") as handle:
-            writer = csv.DictWriter(handle, fieldnames=self.columns)
-            if new_file:
-                writer.writeheader()
-            writer.writerows(rows)
-            handle.flush()
-            os.fsync(handle.fileno())
-        with open(self.jsonl_path, "a") as handle:
-            for row in rows:
-                handle.write(json.dumps(_finite_or_none(row)) + "\n")
-            handle.flush()
-            os.fsync(handle.fileno())
+        sizes = {path: path.stat().st_size if path.exists() else None for path in (self.csv_path, self.jsonl_path)}
+        path = self.csv_path
+        try:
+            with open(self.csv_path, "a", newline="") as handle:
+                writer = csv.DictWriter(handle, fieldnames=self.columns)
+                if new_file:
+                    writer.writeheader()
+                writer.writerows(rows)
+                handle.flush()
+                os.fsync(handle.fileno())
+            path = self.jsonl_path
+            with open(self.jsonl_path, "a") as handle:
+                for row in rows:
+                    handle.write(json.dumps(_finite_or_none(row)) + "\n")
+                handle.flush()
+                os.fsync(handle.fileno())
+        except OSError as error:  # a full disk: cut both files back to their rows before this call
+            for written, size in sizes.items():
+                if size is None:
+                    written.unlink(missing_ok=True)
+                elif written.exists():
+                    os.truncate(written, size)
+            raise output_error(path, error) from error
 
 
 def _finite_or_none(row: Mapping[str, Any]) -> dict:
@@ -98,14 +110,19 @@ def _finite_or_none(row: Mapping[str, Any]) -> dict:
 
 
 def read_metrics(run_dir: str | Path) -> list[dict]:
-    """The rows of run_dir/metrics.jsonl (null -> NaN)."""
+    """The rows of run_dir/metrics.jsonl (null -> NaN); FileNotFoundError / ValueError naming the file."""
     path = Path(run_dir) / JSONL_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"no {JSONL_FILE} in {run_dir} (not a training run folder?)")
     rows = []
-    with open(path) as handle:
-        for line in handle:
+    with open(path, encoding="utf-8", errors="replace") as handle:
+        for number, line in enumerate(handle, 1):
             if line.strip():
-                row = json.loads(line)
-                rows.append({k: (math.nan if v is None else v) for k, v in row.items()})
+                try:
+                    row = json.loads(line)
+                    rows.append({k: (math.nan if v is None else v) for k, v in row.items()})
+                except (json.JSONDecodeError, AttributeError) as error:
+                    raise ValueError(f"{path} line {number} is not a JSON object of metrics ({error})") from None
     return rows
 
 
@@ -202,4 +219,7 @@ if __name__ == "__main__":
     parser.add_argument("--out", required=True)
     parser.add_argument("--title")
     args = parser.parse_args()
-    print(plot_metrics(args.run_dirs, args.out, title=args.title))
+    try:
+        print(plot_metrics(args.run_dirs, args.out, title=args.title))
+    except (OSError, ValueError) as error:
+        parser.exit(1, f"{parser.prog}: error: {error}\n")

@@ -5,15 +5,14 @@ the dynamics sweep).
     paths = write_results(result, "results/")     # results/<env>/<sweep>.{json,csv,md,png}
 
 Every file is first written in full to a temporary name and only then renamed over the old one, and
-only after all of them were produced, so a failing sweep never leaves a partial results file behind.
+only after all of them were produced, so a failing sweep never leaves a partial results file behind
+(nor a temporary one); files get the umask's mode (0644 by default), see tasrl_jax.atomic.
 """
 
 from __future__ import annotations
 
 import csv
 import io
-import os
-import tempfile
 from pathlib import Path
 
 import matplotlib
@@ -24,6 +23,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from envs_mjx.render import draw, save_figure  # noqa: E402
+from tasrl_jax import atomic  # noqa: E402
 from tasrl_jax.checkpoint import write_json_atomic  # noqa: E402
 
 PAPER_RATES = (0.0, 0.25, 0.5, 0.75, 1.0)
@@ -191,34 +191,36 @@ def _plot(result: dict):
     return fig
 
 
-def _atomic_text(path: Path, text: str) -> Path:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    with os.fdopen(fd, "w") as handle:
-        handle.write(text)
-    return Path(tmp)
+def _png_bytes(fig, dpi: int) -> bytes:
+    buffer = io.BytesIO()
+    try:
+        fig.savefig(buffer, format="png", dpi=dpi, bbox_inches="tight")
+    finally:
+        plt.close(fig)
+    return buffer.getvalue()
 
 
 def write_results(result: dict, out_dir) -> dict[str, Path]:
-    """Write <out>/<env>/<sweep>.{json,csv,md,png}; the old files stay until every new one exists."""
+    """Write <out>/<env>/<sweep>.{json,csv,md,png}; the old files stay until every new one exists.
+
+    A failed write (a full disk) leaves no temporary file and raises atomic.OutputError naming the file."""
     folder = Path(out_dir) / result["env"]
-    folder.mkdir(parents=True, exist_ok=True)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise atomic.output_error(folder, error) from error
     stem = folder / result["sweep"]
     staged: dict[str, tuple[Path, Path]] = {}
     try:
-        for ext, text in (("csv", _csv_text(result["rows"])), ("md", markdown(result))):
-            staged[ext] = (_atomic_text(stem.with_suffix(f".{ext}"), text), stem.with_suffix(f".{ext}"))
-        fig = _plot(result)
-        fd, tmp = tempfile.mkstemp(prefix=".plot.", suffix=".png", dir=folder)
-        os.close(fd)
-        fig.savefig(tmp, dpi=120, bbox_inches="tight")
-        plt.close(fig)
-        staged["png"] = (Path(tmp), stem.with_suffix(".png"))
-    except BaseException:
+        png = _png_bytes(_plot(result), dpi=120)
+        for ext, content in (("csv", _csv_text(result["rows"])), ("md", markdown(result)), ("png", png)):
+            final = stem.with_suffix(f".{ext}")
+            staged[ext] = (atomic.write_temp(final, lambda h, c=content: h.write(c), binary=ext == "png"), final)
+        for tmp, final in staged.values():
+            atomic.replace(tmp, final)
+    finally:
         for tmp, _ in staged.values():
             tmp.unlink(missing_ok=True)
-        raise
-    for tmp, final in staged.values():
-        os.replace(tmp, final)
     write_json_atomic(stem.with_suffix(".json"), result)
     return {ext: final for ext, (_, final) in staged.items()} | {"json": stem.with_suffix(".json")}
 
@@ -253,9 +255,6 @@ def write_behaviour_pictures(env, cases: list[tuple[str, dict]], out_dir, frame_
             if not rec["valid"][:, t - 1:].any():
                 break
         name = folder / (title.replace(" ", "_").replace("%", "pct").replace(",", "") + ".gif")
-        fd, tmp = tempfile.mkstemp(prefix=".anim.", suffix=".gif", dir=folder)
-        os.close(fd)
-        imageio.mimsave(tmp, frames, duration=0.08, loop=0)
-        os.replace(tmp, name)
-        written.append(name)
+        gif = imageio.mimwrite("<bytes>", frames, format="GIF", duration=0.08, loop=0)
+        written.append(atomic.write_atomic(name, lambda handle, data=gif: handle.write(data), binary=True))
     return written

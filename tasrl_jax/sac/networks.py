@@ -18,7 +18,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from tasrl_jax.networks import SquashedGaussianPolicy, TwinQ, squashed_gaussian_mode, squashed_gaussian_sample
+from tasrl_jax.networks import (SquashedGaussianPolicy, TwinQ, check_last_axis, squashed_gaussian_mode,
+                                squashed_gaussian_sample)
 
 
 @struct.dataclass
@@ -46,25 +47,29 @@ class SACNetworks:
         action = jnp.zeros((1, self.action_size), jnp.float32)
         return self.policy_module.init(policy_key, obs), self.critic_module.init(critic_key, obs, action)
 
+    def _obs(self, obs):
+        return check_last_axis(obs, self.observation_size, "SAC observations")
+
     def sample(self, policy_params, obs: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
-        mean, log_std = self.policy_module.apply(policy_params, obs)
+        mean, log_std = self.policy_module.apply(policy_params, self._obs(obs))
         return squashed_gaussian_sample(key, mean, log_std, self.action_low, self.action_high)
 
     def sample_many(self, policy_params, obs: jax.Array, key: jax.Array, num: int) -> tuple[jax.Array, jax.Array]:
         """`num` samples per state, (B, num, A) and (B, num), from one pass of the policy network: the
         same draws as `sample` on the observations repeated `num` times, at 1/num of its cost."""
-        mean, log_std = self.policy_module.apply(policy_params, obs)
+        mean, log_std = self.policy_module.apply(policy_params, self._obs(obs))
         shape = mean.shape[:-1] + (num,) + mean.shape[-1:]
         mean = jnp.broadcast_to(mean[..., None, :], shape)
         log_std = jnp.broadcast_to(log_std[..., None, :], shape)
         return squashed_gaussian_sample(key, mean, log_std, self.action_low, self.action_high)
 
     def mode(self, policy_params, obs: jax.Array) -> jax.Array:
-        mean, _ = self.policy_module.apply(policy_params, obs)
+        mean, _ = self.policy_module.apply(policy_params, self._obs(obs))
         return squashed_gaussian_mode(mean, self.action_low, self.action_high)
 
     def q_values(self, critic_params, obs: jax.Array, action: jax.Array) -> jax.Array:
-        return self.critic_module.apply(critic_params, obs, action)
+        action = check_last_axis(action, self.action_size, "SAC critic actions")
+        return self.critic_module.apply(critic_params, self._obs(obs), action)
 
 
 def make_sac_networks(

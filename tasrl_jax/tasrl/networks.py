@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from tasrl_jax.networks import MLP, GaussianPolicy, TwinQ, gaussian_sample, normalise
+from tasrl_jax.networks import MLP, GaussianPolicy, TwinQ, check_last_axis, gaussian_sample, normalise
 
 
 class VAE(nn.Module):
@@ -70,7 +70,8 @@ class SafetyNetworks:
     clip_samples: bool = False
 
     def normalise(self, obs):
-        return normalise(obs, self.observation_scale)
+        return normalise(check_last_axis(obs, self.observation_size, "π_safe / Q_est observations"),
+                         self.observation_scale)
 
     def init(self, key: jax.Array) -> SafetyParams:
         policy_key, critic_key, vae_key = jax.random.split(key, 3)
