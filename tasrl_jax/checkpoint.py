@@ -139,7 +139,7 @@ def latest_step(run_dir: str | Path) -> int | None:
 def _save_item(path: Path, tree: Any) -> None:
     """One pytree with orbax (synchronously)."""
     checkpointer = _checkpointer()
-    checkpointer.save(path, tree)
+    checkpointer.save(path.resolve(), tree)  # orbax needs an absolute path
     checkpointer.wait_until_finished()
 
 

@@ -85,10 +85,12 @@ def _create(path: Path) -> bool:
 
 @contextlib.contextmanager
 def _folder_guard(folder: Path) -> Iterator[None]:
-    """An exclusive flock of the folder for the check-and-take-over (local processes only)."""
+    """An exclusive flock of the folder for the check-and-take-over (local processes only; a file system
+    without flock leaves only the take-over of a stale lock unguarded, creation stays atomic)."""
     fd = os.open(folder, os.O_RDONLY)
     try:
-        fcntl.flock(fd, fcntl.LOCK_EX)
+        with contextlib.suppress(OSError):
+            fcntl.flock(fd, fcntl.LOCK_EX)
         yield
     finally:
         os.close(fd)

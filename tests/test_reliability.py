@@ -205,6 +205,14 @@ def test_checkpoint_without_checksums_still_loads(tmp_path):
     np.testing.assert_array_equal(restored["critic"]["bias"], tree["critic"]["bias"])
 
 
+def test_a_relative_run_folder_saves_and_loads(tmp_path, monkeypatch):
+    """orbax wants absolute paths; a relative --out such as runs/nav1 must work all the same."""
+    monkeypatch.chdir(tmp_path)
+    _, target, tree = _saved_checkpoint(Path("runs") / "nav1")
+    restored = ckpt.restore_checkpoint(Path("runs") / "nav1", target)["params"]
+    np.testing.assert_array_equal(restored["critic"]["kernel"], tree["critic"]["kernel"])
+
+
 @pytest.mark.parametrize("content", [np.random.default_rng(1).bytes(500), b"[1, 2]", b"\xff\xfe{"])
 def test_corrupt_config_json_is_one_clear_error_naming_the_file(tmp_path, content):
     (tmp_path / ckpt.CONFIG_FILE).write_bytes(content)
@@ -371,6 +379,31 @@ def test_a_second_writer_is_refused_naming_the_holder(tmp_path):
     with run_lock(tmp_path) as path:  # free again
         assert json.loads(path.read_text())["pid"] == os.getpid()
     assert not path.exists()
+
+
+RACER = """
+import importlib.util, sys
+spec = importlib.util.spec_from_file_location("runlock", sys.argv[1])
+runlock = importlib.util.module_from_spec(spec); spec.loader.exec_module(runlock)
+try:
+    with runlock.run_lock(sys.argv[2]):
+        print("won", flush=True)
+        sys.stdin.read()
+except runlock.RunLockError as error:
+    print("refused", error, flush=True)
+"""
+
+
+def test_of_writers_started_together_exactly_one_gets_the_folder(tmp_path):
+    racers = [subprocess.Popen([sys.executable, "-c", RACER, str(ROOT / "tasrl_jax" / "runlock.py"), str(tmp_path)],
+                               stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True) for _ in range(4)]
+    try:
+        answers = sorted(racer.stdout.readline().split()[0] for racer in racers)
+    finally:
+        for racer in racers:
+            racer.stdin.close()
+            racer.wait(timeout=30)
+    assert answers == ["refused", "refused", "refused", "won"]
 
 
 def test_a_stale_lock_of_a_dead_process_is_taken_over_with_a_message(tmp_path, capsys):
