@@ -171,7 +171,7 @@ def test_threshold_file_of_random_bytes_names_the_file(tmp_path):
 
 # --- checkpoint integrity -----------------------------------------------------------------------------
 def _saved_checkpoint(run_dir):
-    tree = {"critic": {"kernel": jnp.arange(256.0).reshape(16, 16), "bias": jnp.ones(16)}}
+    tree = {"critic": {"kernel": jax.random.normal(jax.random.PRNGKey(0), (64, 64)), "bias": jnp.ones(64)}}
     folder = ckpt.save_checkpoint(run_dir, 3, {"params": tree})
     return folder, {"params": jax.eval_shape(lambda: tree)}, tree
 
@@ -187,10 +187,12 @@ def test_checkpoint_records_a_sha256_per_file_and_loads_when_intact(tmp_path):
 
 def test_flipped_bytes_in_a_weight_file_fail_the_load_naming_the_file(tmp_path):
     folder, target, _ = _saved_checkpoint(tmp_path)
-    weights = max((p for p in (folder / "params").rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
+    # The array data: orbax's (ocdbt) data files live in folders named d/; the kernel's is the largest.
+    data_files = [p for p in (folder / "params").rglob("*") if p.is_file() and p.parent.name == "d"]
+    weights = max(data_files, key=lambda p: p.stat().st_size)
     data = bytearray(weights.read_bytes())
-    middle = len(data) // 2
-    data[middle:middle + 64] = bytes(b ^ 0xFF for b in data[middle:middle + 64])  # size unchanged
+    assert len(data) > 4000
+    data[1000:3000] = np.random.default_rng(3).bytes(2000)  # 2 000 random bytes, size unchanged
     weights.write_bytes(bytes(data))
     with pytest.raises(ckpt.CheckpointError, match=f"checkpoint file {weights} is corrupt: its SHA-256"):
         ckpt.restore_checkpoint(tmp_path, target)
