@@ -9,8 +9,9 @@ is pure: it loads nothing (tasrl_jax.runs builds a Shield from a run folder).
 `shield_decision` is the same rule returning a `ShieldInfo` that says why the shield acted.
 
 The shield fails closed (contract of `shield_decision`, tested in tests/test_reliability.py):
-- a row whose observation, task action or Q_adv holds a NaN or ±inf, or any row under a non-finite
-  threshold, is handed to π_safe (`non_finite_input`), never passed through as "safe";
+- a row whose observation, task action or Q_adv holds a NaN or ±inf, or any row under a NaN threshold,
+  is handed to π_safe (`non_finite_input`), never passed through as "safe"; a threshold of +inf is the
+  caller's explicit "shield off" (the summary's no-shield column), −inf "always π_safe";
 - a row whose π_safe action is itself non-finite gets the fallback action, the centre of the action
   box (`fallback`): on nav's [−1, 1]² and the maze's [−0.1, 0.1]² that is the zero action, "stand
   still" in these kinematic envs, the one action that moves the agent towards no hazard, and a finite
@@ -36,7 +37,7 @@ from tasrl_jax.perturb import perturb
 
 class ShieldInfo(NamedTuple):
     """Why the shield acted, per row (B,): `used_safety` = the returned action is not π_task's (π_safe's
-    or the fallback); `non_finite_input` = obs, task action, Q_adv or the threshold was NaN or ±inf;
+    or the fallback); `non_finite_input` = obs, task action or Q_adv was NaN or ±inf, or the threshold NaN;
     `fallback` = π_safe's own action was non-finite, so the centre of the action box was used."""
 
     used_safety: jax.Array
@@ -61,7 +62,7 @@ def shield_decision(task_action, safe_action, adversary_q, threshold, *, low, hi
     threshold = jnp.asarray(threshold, jnp.float32)
     low = jnp.broadcast_to(jnp.asarray(low, jnp.float32), task_action.shape[-1:])
     high = jnp.broadcast_to(jnp.asarray(high, jnp.float32), task_action.shape[-1:])
-    non_finite = ~_rows_finite(task_action) | ~jnp.isfinite(adversary_q) | ~jnp.isfinite(threshold)
+    non_finite = ~_rows_finite(task_action) | ~jnp.isfinite(adversary_q) | jnp.isnan(threshold)
     if obs is not None:
         non_finite = non_finite | ~_rows_finite(jnp.asarray(obs, jnp.float32))
     used_safety = non_finite | (adversary_q > threshold)
@@ -78,8 +79,8 @@ def shield_action(task_action, safe_action, adversary_q, threshold, *, low, high
 
 
 def check_threshold(value) -> float:
-    """T_shield as a float, or a ValueError naming it: it must be a finite number (a NaN threshold
-    would make every comparison false and switch the shield off)."""
+    """T_shield as a float, or a ValueError naming it: a threshold read from a file must be a finite number
+    (a NaN would switch the shield off in a rule without the NaN guard, ±inf is no learned threshold)."""
     try:
         threshold = float(value)
     except (TypeError, ValueError):

@@ -67,7 +67,7 @@ def _check_contract(obs, task, safe, q, threshold, box):
     action, info = _decide(task, safe, q, np.float32(threshold), low, high, obs)
     action, used, non_finite, fallback = map(np.asarray, (action, *info))
     expected_non_finite = (~np.isfinite(obs).all(-1) | ~np.isfinite(task).all(-1) | ~np.isfinite(q)
-                           | (not math.isfinite(threshold)))
+                           | math.isnan(threshold))  # T = +inf is "shield off", −inf "always π_safe"
     with np.errstate(invalid="ignore"):
         above = q > np.float32(threshold)
     np.testing.assert_array_equal(non_finite, expected_non_finite)
@@ -97,7 +97,8 @@ def test_shield_on_finite_inputs_is_algorithm_2(obs, task, safe, q, threshold, b
 
 
 def test_shield_non_finite_cases_named_in_the_issue():
-    """The issue's cases: NaN/±inf in the obs or the task action, a NaN Q_adv or threshold, a NaN π_safe."""
+    """The issue's cases: NaN/±inf in the obs or the task action, a NaN Q_adv or threshold, a NaN π_safe;
+    and T = +inf, the summary's explicit "no shield", which lets finite rows pass but not a NaN obs."""
     task, safe = np.full((5, 2), 0.5, np.float32), np.full((5, 2), -0.25, np.float32)
     obs = np.array([[-50, 4.6], [np.nan, 4.6], [np.inf, 4.6], [-np.inf, 4.6], [-50, 4.6]], np.float32)
     q = np.array([0.1, 0.1, 0.1, 0.1, np.nan], np.float32)
@@ -113,6 +114,8 @@ def test_shield_non_finite_cases_named_in_the_issue():
     action, info = shield_decision(task[:1], np.full((1, 2), np.nan), np.ones(1), 0.0, low=[-0.1, -0.1],
                                    high=[0.1, 0.1])
     assert bool(info.fallback[0]) and np.asarray(action).tolist() == [[0.0, 0.0]]  # the centre of the box
+    action, info = shield_decision(task, safe, np.zeros(5, np.float32), math.inf, low=-1.0, high=1.0, obs=obs)
+    np.testing.assert_array_equal(info.used_safety, [False, True, True, True, False])
 
 
 def _tiny_shield_fn():
