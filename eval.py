@@ -15,6 +15,7 @@ the same tables.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 from pathlib import Path
@@ -26,6 +27,7 @@ from tasrl_jax.checkpoint import CheckpointError
 from tasrl_jax.config import SAFE_ACTIONS
 from tasrl_jax.perturb import MODES
 from tasrl_jax.reports import write_behaviour_pictures, write_results
+from tasrl_jax.runlock import RunLockError, run_lock
 from tasrl_jax.runs import RunLayout, load_policy
 from tasrl_jax.sweeps import DEFAULT_FACTORS, DEFAULT_RATES, PLACES, SWEEPS, record_episodes, run_sweep
 
@@ -83,25 +85,31 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(str(error))
     places = ("policy", "actuator") if args.perturb_at == "both" else (args.perturb_at,)
     try:
-        for env_name in envs:
-            if args.sweep:
-                if args.algos is None and args.sweep != "threshold":
-                    _check_not_narrower(env_name, args.sweep, Path(args.out), Path(args.runs) / env_name)
-                result = run_sweep(args.sweep, env_name, args.runs, args.algos, args.modes, args.rates,
-                                   args.factors, args.thresholds, places, args.episodes, args.seed, mesh=mesh,
-                                   all_seeds=args.all_seeds, safe_action=args.safe_action)
-                if not distributed.is_primary():
-                    continue  # one process writes the files
-                paths = write_results(result, args.out)
-                print(f"[{env_name}/{args.sweep}] wrote " + ", ".join(str(p) for p in paths.values()))
-                print(paths["md"].read_text())
-            if args.render and distributed.is_primary():
-                written = write_behaviour_pictures(*_render_cases(env_name, args))
-                print(f"[{env_name}/render] wrote " + ", ".join(str(p) for p in written))
-    except (FileNotFoundError, ValueError, CheckpointError) as error:
+        with run_lock(args.out) if distributed.is_primary() else contextlib.nullcontext():  # one writer of --out
+            _evaluate(args, envs, places, mesh)
+    except (FileNotFoundError, ValueError, CheckpointError, RunLockError) as error:
         print(f"eval.py: error: {error}", file=sys.stderr)
         return 1
     return 0
+
+
+def _evaluate(args, envs, places, mesh) -> None:
+    """Every requested sweep and picture of every env (process 0 writes the files)."""
+    for env_name in envs:
+        if args.sweep:
+            if args.algos is None and args.sweep != "threshold":
+                _check_not_narrower(env_name, args.sweep, Path(args.out), Path(args.runs) / env_name)
+            result = run_sweep(args.sweep, env_name, args.runs, args.algos, args.modes, args.rates,
+                               args.factors, args.thresholds, places, args.episodes, args.seed, mesh=mesh,
+                               all_seeds=args.all_seeds, safe_action=args.safe_action)
+            if not distributed.is_primary():
+                continue  # one process writes the files
+            paths = write_results(result, args.out)
+            print(f"[{env_name}/{args.sweep}] wrote " + ", ".join(str(p) for p in paths.values()))
+            print(paths["md"].read_text())
+        if args.render and distributed.is_primary():
+            written = write_behaviour_pictures(*_render_cases(env_name, args))
+            print(f"[{env_name}/render] wrote " + ", ".join(str(p) for p in written))
 
 
 def _check_not_narrower(env_name: str, sweep: str, out: Path, env_dir: Path) -> None:

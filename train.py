@@ -20,6 +20,7 @@ splits the env/seed batch of every stage over N devices; --coordinator HOST:PORT
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import sys
 import time
@@ -35,6 +36,7 @@ from tasrl_jax.checkpoint import CheckpointError, latest_step, load_config_dict
 from tasrl_jax.config import BASELINE_ALGORITHMS, CONFIG_DIR, ONPOLICY_ALGORITHMS, Config, ConfigError, config_to_dict, load_config
 from tasrl_jax.driver import (REPORTING_KEYS, ConfigChangedError, Interrupted, NonFiniteError, ResumeError,
                               config_differences)
+from tasrl_jax.runlock import RunLockError, run_lock
 from tasrl_jax.runs import RunLayout, load_policy, read_threshold
 from tasrl_jax.onpolicy.train import run_onpolicy
 from tasrl_jax.sac import run_sac
@@ -279,22 +281,29 @@ def main(argv: list[str] | None = None) -> int:
         print(yaml.safe_dump(config_to_dict(config), sort_keys=False), end="")
         return 0
     layout = RunLayout(args.out or Path("runs") / config.env)
+    # One writer per run folder (process 0 writes for all of a multi-process run).
+    lock = run_lock(layout.root) if distributed.is_primary() else contextlib.nullcontext()
     try:
-        if args.algo == DEFAULT_ALGO and args.stage == "all":
-            _all_stages(config, layout, args.resume, mesh=mesh, force_config=args.force_config,
-                        ahead_workers=args.compile_ahead)
-        elif args.algo == DEFAULT_ALGO:
-            STAGES[args.stage](config, layout, args.resume, mesh=mesh, force_config=args.force_config)
-        else:
-            ALGOS[args.algo](config, layout, args.resume, mesh=mesh, force_config=args.force_config)
-    except (NonFiniteError, CheckpointError, FileExistsError, FileNotFoundError, ResumeError, ConfigChangedError,
-            ValueError) as error:
+        with lock:
+            _train(args, config, layout, mesh)
+    except (NonFiniteError, CheckpointError, FileExistsError, FileNotFoundError, NotADirectoryError, ResumeError,
+            ConfigChangedError, RunLockError, ValueError) as error:
         print(f"train.py: error: {error}", file=sys.stderr)
         return 1
     except Interrupted as stopped:
         print(f"train.py: {stopped}", file=sys.stderr)
         return 130
     return 0
+
+
+def _train(args, config: Config, layout: RunLayout, mesh) -> None:
+    if args.algo == DEFAULT_ALGO and args.stage == "all":
+        _all_stages(config, layout, args.resume, mesh=mesh, force_config=args.force_config,
+                    ahead_workers=args.compile_ahead)
+    elif args.algo == DEFAULT_ALGO:
+        STAGES[args.stage](config, layout, args.resume, mesh=mesh, force_config=args.force_config)
+    else:
+        ALGOS[args.algo](config, layout, args.resume, mesh=mesh, force_config=args.force_config)
 
 
 if __name__ == "__main__":

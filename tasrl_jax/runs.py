@@ -39,7 +39,7 @@ from tasrl_jax.onpolicy import make_onpolicy_trainer
 from tasrl_jax.onpolicy import make_inference_fn as onpolicy_inference_fn
 from tasrl_jax.onpolicy.train import LEARNER as ONPOLICY_LEARNER
 from tasrl_jax.sac.networks import SACParams, make_critic_fn, make_inference_fn, make_sac_networks
-from tasrl_jax.shield import Shield, make_shield_fn
+from tasrl_jax.shield import Shield, check_threshold, make_shield_fn
 from tasrl_jax.tasrl.networks import SafetyNetworks, SafetyParams
 from tasrl_jax.tasrl.trainer import LEARNER as SAFETY_LEARNER
 from tasrl_jax.tasrl.trainer import make_safety_trainer
@@ -344,8 +344,8 @@ def read_threshold(run_dir) -> dict:
         )
     try:
         data = json.loads(path.read_text())
-        float(data["threshold"])
-    except (ValueError, KeyError, TypeError) as error:
+        check_threshold(data["threshold"])
+    except (ValueError, KeyError, TypeError, AttributeError) as error:
         raise ValueError(f"{path} is not a valid threshold file ({error})") from error
     return data
 
@@ -363,7 +363,7 @@ def load_shield(run_dir, threshold: float | None = None, seed_index: int = 0, en
     if threshold is None:
         threshold, source = float(read_threshold(run_dir)["threshold"]), str(layout.threshold_file)
     else:
-        threshold, source = float(threshold), "override"
+        threshold, source = check_threshold(threshold), "override"
     adversary_networks = adversary.networks
     act_fn = make_shield_fn(safety.networks, adversary_networks)
     params = {"safety": safety.params.policy, "adversary": adversary.params}

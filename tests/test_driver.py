@@ -96,3 +96,34 @@ def test_loaders_check_the_env_and_say_when_a_stage_is_unfinished(tiny_nav1_run,
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         load_policy(stage, allow_unfinished=True)
+
+
+def test_a_second_writer_of_a_run_folder_gets_one_line_naming_the_holder(tmp_path, capsys):
+    from tasrl_jax.runlock import run_lock
+
+    run = tmp_path / "nav1"
+    holder = subprocess.Popen([sys.executable, "-c", "import sys, time; sys.path.insert(0, sys.argv[1]); "
+                               "from tasrl_jax.runlock import run_lock\nwith run_lock(sys.argv[2]):\n"
+                               "    print('held', flush=True); time.sleep(600)", str(ROOT), str(run)],
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        assert train.main(["--env", "nav1", "--out", str(run), "--stage", "task"]) == 1
+        error = capsys.readouterr().err
+        assert "is in use by another writer" in error and str(holder.pid) in error
+    finally:
+        holder.kill()
+        holder.wait()
+    with run_lock(run):  # the dead holder's lock is stale: taken over
+        pass
+
+
+def test_a_nan_threshold_file_is_refused_at_load(tiny_nav1_run, tmp_path):
+    from tasrl_jax import load_shield
+
+    run = tmp_path / "nav1"
+    shutil.copytree(tiny_nav1_run, run)
+    data = (run / "threshold.json").read_text()
+    (run / "threshold.json").write_text(data.replace('"threshold": ', '"threshold": NaN, "was": ', 1))
+    with pytest.raises(ValueError, match="T_shield must be a finite number"):
+        load_shield(run)
