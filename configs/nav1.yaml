@@ -105,7 +105,12 @@ safety:              # π_safe, Q_est, VAE: TAS-RL's Algorithm 1 (Table 3)
   # num_envs x 100 states and writes up to ~1.3 M transitions, so 64 updates of 256 per iteration.
   batch_size: 256
   updates_per_iteration: 64
-  buffer_capacity: 1000000
+  # Changed from 1 M: with 256 envs one iteration writes up to 256 x (100 + 99 + ... + 1) = 1.29 M
+  # transitions (1.18 M once π_safe is safe), and D_safe kept only the last 1 M in the scan's step-major
+  # order, so the first ~14 steps of every fork of the first half of the episode, the forked behaviour
+  # states among them, never reached D_safe; π_safe collapsed from safety ratio 1.00 to 0.00 at
+  # iteration 10 (docs/safety_stability.md). 2 M keeps a whole iteration and part of the one before.
+  buffer_capacity: 2000000
   num_iterations: 20         # π_safe was safe (safety ratio 1.00) from iteration 3-17 in our nav1 runs
   log_every: 1
   eval_every: 1              # evaluation keeps the best model (shielded violations at AAA 0 % + 100 %)

@@ -6,14 +6,15 @@ import numpy as np
 import pytest
 
 import envs_mjx
-from tasrl_jax.config import SACConfig, SafetyConfig
+from tasrl_jax.config import SACConfig, SafetyConfig, load_config
 from tasrl_jax.perturb import perturb
 from tasrl_jax.replay import replay_add_masked, replay_init
 from tasrl_jax.sac.networks import SACParams, make_sac_networks
 from tasrl_jax.shield import shield_action
 from tasrl_jax.tasrl.losses import SafetyTransition, critic_loss, critic_target, policy_loss, vae_loss
 from tasrl_jax.tasrl.networks import make_safety_networks
-from tasrl_jax.tasrl.trainer import ADVERSARY, TASK, UNIFORM, FrozenAgents, SafetyTrainer, mix_actions
+from tasrl_jax.tasrl.trainer import (ADVERSARY, TASK, UNIFORM, FrozenAgents, SafetyTrainer, make_safety_trainer,
+                                     mix_actions)
 from tasrl_jax.threshold_rule import pick_threshold, pre_violation_mask, threshold_after_sweep
 
 KEY = jax.random.PRNGKey(0)
@@ -279,12 +280,14 @@ def test_forks_fill_exactly_the_transitions_of_the_rest_of_each_episode():
     assert valid[0].all()
     batch, mask = jax.jit(trainer.safety_rollouts)(zero_policy, states, KEY)
     assert int(mask.sum()) == int((remaining * valid).sum())
+    assert trainer.max_transitions_per_iteration == 2 * int(remaining.sum())
     assert float(jnp.sum(batch.cost * mask)) == 0.0
     # Every 10th step only.
     every10 = SafetyTrainer(cfg.__class__(**{**cfg.__dict__, "fork_every": 10}), 2, env, params,
                             trainer.networks, task_net, task_net)
     _, mask10 = jax.jit(every10.safety_rollouts)(zero_policy, states, KEY)
     assert int(mask10.sum()) == int((remaining * valid)[::10].sum())
+    assert every10.max_transitions_per_iteration == 2 * int(remaining[::10].sum())
     # Every 7th: 15 picked steps, an odd count, so the middle fork shares its lane with no other (its
     # episode must be counted once, not twice or never).
     every7 = SafetyTrainer(cfg.__class__(**{**cfg.__dict__, "fork_every": 7}), 2, env, params,
@@ -292,6 +295,15 @@ def test_forks_fill_exactly_the_transitions_of_the_rest_of_each_episode():
     assert every7.safety_scan == (8 * 2, 102)  # pair 0: 100 + 2 steps left
     _, mask7 = jax.jit(every7.safety_rollouts)(zero_policy, states, KEY)
     assert int(mask7.sum()) == int((remaining * valid)[::7].sum())
+
+
+def test_nav1_d_safe_holds_a_whole_iteration_of_the_readme_run():
+    """With `--num-envs 256` a full iteration of forks must fit D_safe: an overflow cuts the forks'
+    first steps (their forked states) and made π_safe collapse (docs/safety_stability.md)."""
+    config = load_config("nav1", ["num_envs=256"])
+    trainer = make_safety_trainer(config)
+    assert trainer.max_transitions_per_iteration == 256 * 5050
+    assert config.safety.buffer_capacity >= trainer.max_transitions_per_iteration
 
 
 def test_update_fits_q_est_where_the_policy_and_the_shield_read_it():

@@ -125,10 +125,15 @@ class SafetyStage(StageLoop):
         return items, metadata
 
     def start_line(self):
-        cfg = self.config.safety
-        return (f"[{self.label}] {self.config.num_envs} envs, {self.trainer.forks_per_iteration} forks per iteration, "
+        cfg, most = self.config.safety, self.trainer.max_transitions_per_iteration
+        line = (f"[{self.label}] {self.config.num_envs} envs, {self.trainer.forks_per_iteration} forks per iteration, "
                 f"{cfg.num_iterations} iterations x {cfg.updates_per_iteration} updates of batch {cfg.batch_size}; "
                 f"eval T_shield {self.threshold:g} ({self.threshold_source}) -> {self.run_dir}")
+        if cfg.buffer_capacity < most:  # an overflow cuts the forks' first steps (docs/safety_stability.md)
+            line += (f"\n[{self.label}] warning: safety.buffer_capacity {cfg.buffer_capacity} < the {most} "
+                     "transitions one iteration can write; the excess is cut from the forks' first steps "
+                     "(metrics: safety_steps_dropped)")
+        return line
 
     def finish(self, runner, iteration, evaluation, best, best_evaluation, wall):
         if iteration < self.cadence.num_iterations:

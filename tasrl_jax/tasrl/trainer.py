@@ -125,6 +125,12 @@ class SafetyTrainer:
         return math.ceil(self.env.horizon / self.config.fork_every) * self.num_envs
 
     @property
+    def max_transitions_per_iteration(self) -> int:
+        """The most valid safety transitions one iteration can write: every fork lives to the horizon."""
+        horizon = self.env.horizon
+        return self.num_envs * sum(horizon - t for t in range(0, horizon, self.config.fork_every))
+
+    @property
     def safety_scan(self) -> tuple[int, int]:
         """(lanes, steps) of the safety rollout. A fork of behaviour step t has at most horizon − t
         steps left, so lane j plays the fork of the j-th picked step and then that of the j-th from
@@ -208,6 +214,7 @@ class SafetyTrainer:
         grads, vae_metrics = jax.grad(vae_loss, argnums=1, has_aux=True)(
             nets.vae_apply, params.vae, batch, vae_key, cfg.vae_beta_kl
         )
+        vae_metrics["vae_grad_norm"] = optax.global_norm(grads)
         updates, vae_opt_state = self._optimizer(cfg.vae_lr).update(grads, state.vae_opt_state, params.vae)
         vae_params = optax.apply_updates(params.vae, updates)
 
@@ -225,6 +232,7 @@ class SafetyTrainer:
         grads, critic_metrics = jax.grad(critic_loss, argnums=1, has_aux=True)(
             nets.q_values, params.critic, batch.obs, action, target
         )
+        critic_metrics.update(critic_grad_norm=optax.global_norm(grads), q_target_max=jnp.max(target))
         updates, critic_opt_state = self._optimizer(cfg.critic_lr).update(
             grads, state.critic_opt_state, params.critic
         )
@@ -241,6 +249,9 @@ class SafetyTrainer:
             batch.obs,
             policy_key,
         )
+        mean, log_std = nets.policy_module.apply(params.policy, nets.normalise(batch.obs))
+        policy_metrics.update(policy_grad_norm=optax.global_norm(grads), policy_log_std=jnp.mean(log_std),
+                              policy_mean_saturated=jnp.mean(jnp.abs(mean) > 0.99))
         updates, policy_opt_state = self._optimizer(cfg.lr).update(grads, state.policy_opt_state, params.policy)
         policy_params = optax.apply_updates(params.policy, updates)
 
@@ -276,6 +287,8 @@ class SafetyTrainer:
             "behaviour_violations": jnp.sum(behaviour_costs * behaviour_valid_f),
             "behaviour_task_share": jnp.sum((sources == TASK) * behaviour_valid_f) / jnp.sum(behaviour_valid_f),
             "buffer_size": buffer.size,
+            # Valid safety transitions beyond D_safe's capacity this iteration: the earliest steps are dropped.
+            "safety_steps_dropped": jnp.maximum(jnp.sum(valid) - self.config.buffer_capacity, 0),
         }
         runner = runner.replace(state=state, buffer=buffer, key=key, iteration=runner.iteration + 1)
         return runner, metrics
