@@ -147,3 +147,33 @@ baselines:           # RP, LR, RSPO, RCPO, SQRL, RRL-MF (tasrl_jax/baselines): e
   rrl_pretrain_updates: 500
   recovery_hidden_sizes: [256, 256]   # RRL-MF's recovery policy (not in Table 4; as Q_risk)
   recovery_lr: 3.0e-4
+
+# The on-policy learners (train.py --algo trpo|cpo|ppo_lag; the paper runs them on Safety Gym). Settings
+# of the measured nav1 runs (docs/results.md, "On-policy learners"): 32 envs x 100 steps per iteration,
+# 64-64 tanh, reward scale 0.01; the rest OnPolicyConfig's defaults.
+trpo:
+  hidden_sizes: [64, 64]
+  num_envs: 32
+  steps_per_iteration: 100
+  reward_scale: 0.01
+  value_minibatches: 4
+  cost_penalty: 5000.0       # as SAC's task: unpenalised, TRPO learns to drive into the nearest wall
+  num_iterations: 60
+cpo:                         # max-KL 0.001, damping 0.01: the TAS-RL code's CPO (Config's default)
+  hidden_sizes: [64, 64]
+  num_envs: 32
+  steps_per_iteration: 100
+  reward_scale: 0.01
+  value_minibatches: 4
+  cost_limit: 0.1            # violations per 100 steps of experience (a violation ends the episode)
+  num_iterations: 200
+ppo_lag:
+  hidden_sizes: [64, 64]
+  num_envs: 32
+  steps_per_iteration: 100
+  reward_scale: 0.01
+  value_minibatches: 4
+  ppo_minibatches: 4
+  cost_limit: 0.1
+  lagrangian_ki: 1.0         # lambda's gradient-ascent step for a limit of 0.1 (0.05 suits Safety Gym's 25)
+  num_iterations: 100
