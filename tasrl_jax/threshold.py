@@ -291,6 +291,8 @@ def main(argv=None) -> int:
     parser.add_argument("--quantile", type=float, default=0.05, help="for --rule quantile")
     distributed.add_device_arguments(parser)
     args = parser.parse_args(argv)
+    if args.episodes < 2:
+        parser.error(f"--episodes must be at least 2 (half behaviour mixture, half π_adv), got {args.episodes}")
     try:
         mesh = distributed.setup_devices(args)
     except distributed.DeviceError as error:

@@ -127,3 +127,21 @@ def test_a_nan_threshold_file_is_refused_at_load(tiny_nav1_run, tmp_path):
     (run / "threshold.json").write_text(data.replace('"threshold": ', '"threshold": NaN, "was": ', 1))
     with pytest.raises(ValueError, match="T_shield must be a finite number"):
         load_shield(run)
+
+
+def test_bad_inputs_to_the_command_lines_are_one_line_each(tmp_path, capsys):
+    from tasrl_jax import threshold
+
+    garbage = tmp_path / "garbage.yaml"
+    garbage.write_bytes(bytes(range(256)) * 4)
+    with pytest.raises(SystemExit) as stop:
+        train.main(["--config", str(garbage), "--print-config"])
+    assert stop.value.code == 2 and "is not valid YAML" in capsys.readouterr().err
+    existing_file = tmp_path / "a_file"
+    existing_file.write_text("not a folder")
+    assert train.main(["--env", "nav1", "--out", str(existing_file), "--stage", "task"]) == 1
+    error = capsys.readouterr().err
+    assert error.count("\n") == 1 and "cannot use" in error and str(existing_file) in error
+    with pytest.raises(SystemExit) as stop:
+        threshold.main(["--env", "nav1", "--runs", str(tmp_path), "--episodes", "0"])
+    assert stop.value.code == 2 and "--episodes must be at least 2" in capsys.readouterr().err
