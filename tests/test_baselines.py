@@ -23,7 +23,7 @@ from tasrl_jax.baselines import (
     run_baseline,
 )
 from tasrl_jax.baselines import losses
-from tasrl_jax.config import BASELINE_ALGORITHMS, ConfigError, load_config
+from tasrl_jax.config import BASELINE_ALGORITHMS, ConfigError, config_to_dict, load_config
 from tasrl_jax.progress import read_metrics
 from tasrl_jax.sac import NonFiniteError
 from tasrl_jax.sac.losses import actor_loss
@@ -358,9 +358,12 @@ def test_algo_all_runs_sac_and_every_baseline_reusing_finished_and_resuming_part
 
     calls = []
     for algo in ALGORITHMS:
-        monkeypatch.setitem(train.ALGOS, algo, lambda config, out, resume, mesh=None, algo=algo: calls.append((algo, out, resume)))
-    (tmp_path / "task").mkdir()
-    (tmp_path / "task" / "eval.json").write_text("{}")  # SAC finished: reused
+        monkeypatch.setitem(train.ALGOS, algo, lambda config, layout, resume, mesh=None, force_config=False,
+                            algo=algo: calls.append((algo, layout.root, resume)))
+    # SAC finished with this config: reused (a finished stage's config.json is compared before reuse)
+    task_config, _ = train.stage_config(load_config("nav1", ["num_seeds=3"]), "task")
+    ckpt.save_config(tmp_path / "task", {"learner": "sac", "stage": "task", "config": config_to_dict(task_config)})
+    (tmp_path / "task" / "eval.json").write_text("{}")
     ckpt.save_checkpoint(tmp_path / "lr", 5, {"state": {"x": np.zeros(1)}})  # LR interrupted: resumed
     assert train.main(["--env", "nav1", "--algo", "all", "--out", str(tmp_path), "--seeds", "3"]) == 0
     assert [c[0] for c in calls] == list(BASELINE_ALGORITHMS)

@@ -304,11 +304,12 @@ def test_full_disk_during_results_writes_is_one_error_and_leaves_no_temp_file(tm
 def test_full_disk_during_metrics_writes_cuts_both_files_back(tmp_path, monkeypatch):
     writer = MetricsWriter(tmp_path)
     writer.write([{"iteration": 1, "loss": 0.5}])
-    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    files = lambda: {p.name: p.read_bytes() for p in tmp_path.iterdir() if p.is_file()}  # noqa: E731
+    before = files()
     _full_disk(monkeypatch)
     with pytest.raises(OutputError, match=r"cannot write .*metrics\.csv: No space left on device"):
         writer.write([{"iteration": 2, "loss": 0.25}])
-    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before
+    assert files() == before
 
 
 # --- command-line tools: one line, no traceback -------------------------------------------------------

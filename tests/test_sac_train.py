@@ -192,7 +192,9 @@ def test_train_cli_maps_flags_to_the_config_and_stage_folder(monkeypatch, tmp_pa
     import train
 
     calls = []
-    monkeypatch.setitem(train.STAGES, "task", lambda config, out, resume, mesh=None: calls.append((config, out, resume)))
+    monkeypatch.setitem(train.STAGES, "task",
+                        lambda config, layout, resume, mesh=None, force_config=False: calls.append(
+                            (config, layout.root, resume)))
     monkeypatch.chdir(tmp_path)
     code = train.main(
         ["--env", "nav2", "--stage", "task", "--num-envs", "64", "--seeds", "3", "--seed", "9",
