@@ -33,12 +33,26 @@ import envs_mjx
 from tasrl_jax import ahead, compilation_cache, distributed, summary, threshold
 from tasrl_jax.baselines import run_baseline
 from tasrl_jax.checkpoint import CheckpointError, latest_step, load_config_dict
-from tasrl_jax.config import BASELINE_ALGORITHMS, CONFIG_DIR, ONPOLICY_ALGORITHMS, Config, ConfigError, config_to_dict, load_config
-from tasrl_jax.driver import (REPORTING_KEYS, ConfigChangedError, Interrupted, NonFiniteError, ResumeError,
-                              config_differences)
+from tasrl_jax.config import (
+    BASELINE_ALGORITHMS,
+    CONFIG_DIR,
+    ONPOLICY_ALGORITHMS,
+    Config,
+    ConfigError,
+    config_to_dict,
+    load_config,
+)
+from tasrl_jax.driver import (
+    REPORTING_KEYS,
+    ConfigChangedError,
+    Interrupted,
+    NonFiniteError,
+    ResumeError,
+    config_differences,
+)
+from tasrl_jax.onpolicy.train import run_onpolicy
 from tasrl_jax.runlock import RunLockError, run_lock
 from tasrl_jax.runs import RunLayout, load_policy, read_threshold
-from tasrl_jax.onpolicy.train import run_onpolicy
 from tasrl_jax.sac import run_sac
 from tasrl_jax.sac.train import ahead_builders as sac_builders
 from tasrl_jax.tasrl.train import ahead_builders as safety_builders

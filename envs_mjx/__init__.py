@@ -22,8 +22,18 @@ for _line in _mjx_import_output.getvalue().splitlines():
     if not _line.startswith(("Failed to import warp:", "Failed to import mujoco_warp:")):
         print(_line)
 
-from envs_mjx.base import (AutoReset, Env, EnvState, EpisodeStats, ExploringStarts, StepResult, Transition,
-                           episode_stats, fork, rollout)
+from envs_mjx.base import (
+    AutoReset,
+    Env,
+    EnvState,
+    EpisodeStats,
+    ExploringStarts,
+    StepResult,
+    Transition,
+    episode_stats,
+    fork,
+    rollout,
+)
 from envs_mjx.maze import make_maze
 from envs_mjx.navigation import make_nav1, make_nav2
 from envs_mjx.safetygym import make_car_button1, make_car_goal1

@@ -15,7 +15,7 @@ from __future__ import annotations
 import os
 import secrets
 from pathlib import Path
-from typing import Callable, IO
+from typing import IO, Callable
 
 
 class OutputError(OSError):

@@ -22,9 +22,16 @@ from pathlib import Path
 from typing import Iterable, Optional
 
 import envs_mjx
-from tasrl_jax.config_io import (ConfigError, _check_choice, _check_positive, _check_range, apply_overrides,
-                                 from_dict, read_yaml)
-from tasrl_jax.config_io import config_to_dict  # noqa: F401  (part of this module's API: config.json)
+from tasrl_jax.config_io import (
+    ConfigError,
+    _check_choice,
+    _check_positive,
+    _check_range,
+    apply_overrides,
+    config_to_dict,  # noqa: F401  (part of this module's API: config.json)
+    from_dict,
+    read_yaml,
+)
 from tasrl_jax.onpolicy.config import ONPOLICY_ALGORITHMS, OnPolicyConfig
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"

@@ -35,15 +35,14 @@ from tasrl_jax.baselines.trainer import LEARNER as BASELINE_LEARNER
 from tasrl_jax.baselines.trainer import BaselineParams, BaselineTrainer, make_baseline_trainer, params_of_state
 from tasrl_jax.config import BASELINE_ALGORITHMS, Config, config_from_json_dict
 from tasrl_jax.driver import EVAL_FILE
-from tasrl_jax.onpolicy import make_onpolicy_trainer
 from tasrl_jax.onpolicy import make_inference_fn as onpolicy_inference_fn
+from tasrl_jax.onpolicy import make_onpolicy_trainer
 from tasrl_jax.onpolicy.train import LEARNER as ONPOLICY_LEARNER
 from tasrl_jax.sac.networks import SACParams, make_critic_fn, make_inference_fn, make_sac_networks
 from tasrl_jax.shield import Shield, check_threshold, make_shield_fn
 from tasrl_jax.tasrl.networks import SafetyNetworks, SafetyParams
 from tasrl_jax.tasrl.trainer import LEARNER as SAFETY_LEARNER
 from tasrl_jax.tasrl.trainer import make_safety_trainer
-
 
 
 @dataclasses.dataclass(frozen=True)

@@ -6,7 +6,6 @@ sampled π_adv, π_safe as the run's safety.safe_action), with T_shield from the
 
 from __future__ import annotations
 
-
 import jax
 import jax.numpy as jnp
 import numpy as np

@@ -39,8 +39,16 @@ from tasrl_jax.evaluate import run_episodes
 from tasrl_jax.runs import RunLayout, load_policy, load_run_config, load_safety, read_threshold
 from tasrl_jax.shield import agents_shielded_policy
 from tasrl_jax.tasrl.trainer import mix_actions
-from tasrl_jax.threshold_rule import (PAPER_THRESHOLDS, PRE_VIOLATION_STEPS, RULES, share_above, pick_threshold,
-                                      pre_violation_mask, sweep_grid, threshold_after_sweep)
+from tasrl_jax.threshold_rule import (
+    PAPER_THRESHOLDS,
+    PRE_VIOLATION_STEPS,
+    RULES,
+    pick_threshold,
+    pre_violation_mask,
+    share_above,
+    sweep_grid,
+    threshold_after_sweep,
+)
 
 # The pipeline's sizes; the defaults of run_threshold / run_sensitivity and of ahead_builders, which
 # must compile the same shapes.

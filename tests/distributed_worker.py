@@ -24,9 +24,9 @@ import numpy as np
 from probe_envs import Line  # this script's folder, tests/
 from tasrl_jax import distributed
 from tasrl_jax.config import load_config
+from tasrl_jax.driver import RunnerLayout
 from tasrl_jax.sac import run_sac
 from tasrl_jax.sac.networks import SACParams
-from tasrl_jax.driver import RunnerLayout
 from tasrl_jax.tasrl.trainer import FrozenAgents, make_safety_trainer
 
 # Tiny and seeded: 8 envs x 2 seeds (2 does not divide over 4 devices, so the envs are split),

@@ -15,6 +15,7 @@ from tasrl_jax import checkpoint as ckpt
 from tasrl_jax.agents import available_agents, known_agents, load_agent
 from tasrl_jax.baselines import (
     ALGORITHMS,
+    losses,
     make_act_fns,
     make_baseline_trainer,
     recovery_switch,
@@ -22,12 +23,11 @@ from tasrl_jax.baselines import (
     rejection_sample,
     run_baseline,
 )
-from tasrl_jax.baselines import losses
 from tasrl_jax.config import BASELINE_ALGORITHMS, ConfigError, load_config
+from tasrl_jax.driver import compiled, seed_keys
 from tasrl_jax.progress import read_metrics
 from tasrl_jax.sac import NonFiniteError
 from tasrl_jax.sac.losses import actor_loss
-from tasrl_jax.driver import compiled, seed_keys
 
 # Small networks for the probes (the rules do not depend on the sizes).
 PROBE = ["num_envs=4", "task.hidden_sizes=[16, 16]", "task.batch_size=8", "baselines.risk_hidden_sizes=[16, 16]",

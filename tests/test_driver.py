@@ -9,9 +9,9 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import TINY
 
 import train
+from conftest import TINY
 from tasrl_jax.checkpoint import latest_step
 
 ROOT = Path(__file__).resolve().parent.parent

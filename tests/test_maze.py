@@ -23,8 +23,19 @@ from mujoco import mjx
 import envs_mjx
 from envs_mjx.base import EnvState
 from envs_mjx.maze import (
-    GOAL, MAX_ACTION, START_BOX, SUBSTEPS, TIMESTEP, TOOL_MASS, TOOL_RADIUS, WALLS, WALLS_64,
-    MazeParams, distance_to_goal, in_contact, make_maze,
+    GOAL,
+    MAX_ACTION,
+    START_BOX,
+    SUBSTEPS,
+    TIMESTEP,
+    TOOL_MASS,
+    TOOL_RADIUS,
+    WALLS,
+    WALLS_64,
+    MazeParams,
+    distance_to_goal,
+    in_contact,
+    make_maze,
 )
 from envs_mjx.maze_reference import Reference, reference_xml
 

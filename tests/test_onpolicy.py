@@ -12,8 +12,14 @@ from tasrl_jax.config_io import ConfigError
 from tasrl_jax.onpolicy import OnPolicyConfig, make_inference_fn, make_onpolicy_trainer
 from tasrl_jax.onpolicy.networks import RunningStats, gaussian_kl, make_onpolicy_networks
 from tasrl_jax.onpolicy.rollout import gae
-from tasrl_jax.onpolicy.trust_region import (CPO_INFEASIBLE, CPO_INFEASIBLE_NOW, CPO_PARTLY_FEASIBLE,
-                                             conjugate_gradient, cpo_step, fisher_vector_product)
+from tasrl_jax.onpolicy.trust_region import (
+    CPO_INFEASIBLE,
+    CPO_INFEASIBLE_NOW,
+    CPO_PARTLY_FEASIBLE,
+    conjugate_gradient,
+    cpo_step,
+    fisher_vector_product,
+)
 from tasrl_jax.onpolicy.updates import LagrangeState, PolicyData, trpo_update, update_multiplier
 
 TINY = OnPolicyConfig(hidden_sizes=(8,), num_envs=4, steps_per_iteration=8, value_minibatches=2, ppo_minibatches=2,

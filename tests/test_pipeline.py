@@ -12,6 +12,7 @@ import train
 from conftest import TINY
 from tasrl_jax import load_shield
 
+
 @pytest.fixture(scope="module")
 def run_dir(tiny_nav1_run):
     return tiny_nav1_run

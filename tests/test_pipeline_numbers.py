@@ -7,7 +7,6 @@ import json
 import sys
 from pathlib import Path
 
-
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tools"))
 from record_tiny_pipeline import OUT, numbers  # noqa: E402
 

@@ -33,8 +33,8 @@ from tasrl_jax.atomic import OutputError
 from tasrl_jax.config import SACConfig, SafetyConfig
 from tasrl_jax.progress import MetricsWriter
 from tasrl_jax.runlock import LOCK_FILE, RunLockError, run_lock
-from tasrl_jax.sac.networks import make_sac_networks
 from tasrl_jax.runs import read_threshold
+from tasrl_jax.sac.networks import make_sac_networks
 from tasrl_jax.shield import check_threshold, make_shield_fn, shield_action, shield_decision
 from tasrl_jax.tasrl.networks import make_safety_networks
 

@@ -12,6 +12,7 @@ import pytest
 
 from probe_envs import OneStep
 from tasrl_jax.config import Config, ConfigError, SACConfig
+from tasrl_jax.driver import seed_keys
 from tasrl_jax.networks import (
     squashed_gaussian_log_prob,
     squashed_gaussian_mode,
@@ -19,7 +20,6 @@ from tasrl_jax.networks import (
 )
 from tasrl_jax.sac.losses import SACBatch, actor_loss, alpha_loss, critic_loss, polyak_update
 from tasrl_jax.sac.networks import SACParams, make_critic_fn, make_inference_fn, make_sac_networks
-from tasrl_jax.driver import seed_keys
 from tasrl_jax.sac.trainer import default_target_entropy, make_trainer
 
 KEY = jax.random.PRNGKey(0)

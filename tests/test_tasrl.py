@@ -13,8 +13,15 @@ from tasrl_jax.sac.networks import SACParams, make_sac_networks
 from tasrl_jax.shield import shield_action
 from tasrl_jax.tasrl.losses import SafetyTransition, critic_loss, critic_target, policy_loss, vae_loss
 from tasrl_jax.tasrl.networks import make_safety_networks
-from tasrl_jax.tasrl.trainer import (ADVERSARY, TASK, UNIFORM, FrozenAgents, SafetyTrainer, make_safety_trainer,
-                                     mix_actions)
+from tasrl_jax.tasrl.trainer import (
+    ADVERSARY,
+    TASK,
+    UNIFORM,
+    FrozenAgents,
+    SafetyTrainer,
+    make_safety_trainer,
+    mix_actions,
+)
 from tasrl_jax.threshold_rule import pick_threshold, pre_violation_mask, threshold_after_sweep
 
 KEY = jax.random.PRNGKey(0)

@@ -9,11 +9,22 @@ networks.py and losses.py are the pieces, trainer.py the pure algorithm (one SAC
 train.py the stage driver; tasrl_jax.runs loads their run folders and tasrl_jax.agents their agents.
 """
 
-from tasrl_jax.baselines.networks import (BaselineNetworks, make_baseline_networks, recovery_switch, rejection_index,
-                                          rejection_sample)
+from tasrl_jax.baselines.networks import (
+    BaselineNetworks,
+    make_baseline_networks,
+    recovery_switch,
+    rejection_index,
+    rejection_sample,
+)
 from tasrl_jax.baselines.train import run_baseline
-from tasrl_jax.baselines.trainer import (BaselineParams, BaselineTrainer, BaselineTrainingState, make_act_fns,
-                                         make_baseline_trainer, params_of_state)
+from tasrl_jax.baselines.trainer import (
+    BaselineParams,
+    BaselineTrainer,
+    BaselineTrainingState,
+    make_act_fns,
+    make_baseline_trainer,
+    params_of_state,
+)
 from tasrl_jax.config import BASELINE_ALGORITHMS
 
 ALGORITHMS = ("sac",) + BASELINE_ALGORITHMS  # every baseline row of Tables 6–8

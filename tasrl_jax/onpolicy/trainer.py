@@ -28,11 +28,23 @@ import envs_mjx
 from tasrl_jax.evaluate import run_episodes
 from tasrl_jax.networks import gaussian_sample
 from tasrl_jax.onpolicy.config import OnPolicyConfig
-from tasrl_jax.onpolicy.networks import (OnPolicyNetworks, OnPolicyParams, RunningStats, make_inference_fn,
-                                         make_onpolicy_networks)
+from tasrl_jax.onpolicy.networks import (
+    OnPolicyNetworks,
+    OnPolicyParams,
+    RunningStats,
+    make_inference_fn,
+    make_onpolicy_networks,
+)
 from tasrl_jax.onpolicy.rollout import Batch, episode_metrics, gae
-from tasrl_jax.onpolicy.updates import (LagrangeState, PolicyData, cpo_update, ppo_update, trpo_update,
-                                        update_multiplier, value_update)
+from tasrl_jax.onpolicy.updates import (
+    LagrangeState,
+    PolicyData,
+    cpo_update,
+    ppo_update,
+    trpo_update,
+    update_multiplier,
+    value_update,
+)
 
 # Per-iteration metrics every algorithm reports (besides its update's own).
 EPISODE_KEYS = ("episodes", "return_sum", "cost_sum", "successes", "violations")

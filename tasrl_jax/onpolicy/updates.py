@@ -22,8 +22,13 @@ from flax import struct
 from jax.flatten_util import ravel_pytree
 
 from tasrl_jax.onpolicy.networks import OnPolicyNetworks, RunningStats, gaussian_kl, gaussian_log_prob
-from tasrl_jax.onpolicy.trust_region import (backtracking_line_search, conjugate_gradient, cpo_step,
-                                             fisher_vector_product, trpo_step)
+from tasrl_jax.onpolicy.trust_region import (
+    backtracking_line_search,
+    conjugate_gradient,
+    cpo_step,
+    fisher_vector_product,
+    trpo_step,
+)
 
 
 class PolicyData(NamedTuple):

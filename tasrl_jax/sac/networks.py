@@ -18,8 +18,13 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from tasrl_jax.networks import (SquashedGaussianPolicy, TwinQ, check_last_axis, squashed_gaussian_mode,
-                                squashed_gaussian_sample)
+from tasrl_jax.networks import (
+    SquashedGaussianPolicy,
+    TwinQ,
+    check_last_axis,
+    squashed_gaussian_mode,
+    squashed_gaussian_sample,
+)
 
 
 @struct.dataclass

@@ -20,11 +20,20 @@ import jax
 import numpy as np
 
 import envs_mjx
-from tasrl_jax import ahead
+from tasrl_jax import ahead, distributed
 from tasrl_jax import checkpoint as ckpt
-from tasrl_jax import distributed
 from tasrl_jax.config import Config
-from tasrl_jax.driver import EVAL_FILE, Cadence, RunnerLayout, StageLoop, chunk_lengths, compiled, first_seed, fmt_list, seed_keys
+from tasrl_jax.driver import (
+    EVAL_FILE,
+    Cadence,
+    RunnerLayout,
+    StageLoop,
+    chunk_lengths,
+    compiled,
+    first_seed,
+    fmt_list,
+    seed_keys,
+)
 from tasrl_jax.progress import progress_line
 from tasrl_jax.sac.trainer import LOSS_KEYS, SAC_STAGES, SACTrainer, make_trainer
 

@@ -14,9 +14,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from tasrl_jax import ahead
+from tasrl_jax import ahead, distributed
 from tasrl_jax import checkpoint as ckpt
-from tasrl_jax import distributed
 from tasrl_jax.config import config_to_dict
 from tasrl_jax.driver import EVAL_FILE, Cadence, StageLoop, chunk_lengths
 from tasrl_jax.progress import progress_line
