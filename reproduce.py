@@ -121,7 +121,8 @@ def render(envs, seeds: int, runs: Path, out: Path, log=print) -> list[Path]:
                     target = figures / f"{env}_{name}_seed{seed}.png"
                     shutil.copyfile(source, target)
                     written.append(target)
-            for name, stages in (("sac_training_curves", ("task", "adversary")), ("safety_training_curves", ("safety",))):
+            for name, stages in (("sac_training_curves", ("task", "adversary")),
+                                 ("safety_training_curves", ("safety",))):
                 folders = [layout.stage(s) for s in stages if (layout.stage(s) / "metrics.jsonl").exists()]
                 if folders:
                     target = figures / f"{env}_{name}_seed{seed}.png"
@@ -174,7 +175,8 @@ def execute(steps: list[Step], log=print) -> int:
             f"{estimate})")
         step_start = time.perf_counter()
         if step.run() != 0:
-            log(f"[reproduce] error: {step.name} failed; fix it and run the same command again (finished steps are kept)")
+            log(f"[reproduce] error: {step.name} failed; fix it and run the same command again "
+                "(finished steps are kept)")
             return 1
         spent[step.kind].append(time.perf_counter() - step_start)
     log(f"[reproduce] all {len(steps)} steps done in {(time.perf_counter() - start) / 60:.1f} min")

@@ -143,13 +143,15 @@ def main() -> None:
     print(json.dumps(result, indent=1))
     label = " (SIMULATED CPU devices: not a scaling result)" if simulated else ""
     print(f"\n{args.env}, {args.scaling} scaling on {result['device']}{label}")
-    print("| devices | envs | forks | rollout steps/s | eff. | iteration steps/s | eff. | sweep episodes | sweep steps/s | eff. |")
+    print("| devices | envs | forks | rollout steps/s | eff. | iteration steps/s | eff. | sweep episodes | "
+          "sweep steps/s | eff. |")
     print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     fmt = lambda e: f"{e:.0%}" if e is not None else "-"
     for r in rows:
         print(f"| {r['devices']} | {r['num_envs']} | {r['forks']} | {r['rollout_steps_per_s']:.3g} | "
               f"{fmt(r['rollout_efficiency'])} | {r['iteration_steps_per_s']:.3g} | {fmt(r['iteration_efficiency'])} | "
-              f"{r['episodes']} x {len(DYNAMICS_FACTORS)} | {r['sweep_steps_per_s']:.3g} | {fmt(r['sweep_efficiency'])} |")
+              f"{r['episodes']} x {len(DYNAMICS_FACTORS)} | {r['sweep_steps_per_s']:.3g} | "
+              f"{fmt(r['sweep_efficiency'])} |")
     if skipped:
         print(f"skipped (only {available} devices): {skipped}")
     if args.out:

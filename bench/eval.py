@@ -87,18 +87,19 @@ def main(argv=None) -> int:
         rates = jnp.asarray([p["rate"] for p in points], jnp.float32)
         factors = jnp.asarray([p["factor"] for p in points], jnp.float32)
         key = jax.random.PRNGKey(args.seed)
-        first, _ = timed(lambda: run(kinds, rates, factors, None, key))    # compile + run (what eval.py pays)
-        second, _ = timed(lambda: run(kinds, rates, factors, None, key))   # run only
+        # The closures below run within this iteration (timed calls them at once): noqa B023.
+        first, _ = timed(lambda: run(kinds, rates, factors, None, key))  # noqa: B023  (compile + run, as eval.py)
+        second, _ = timed(lambda: run(kinds, rates, factors, None, key))  # noqa: B023  (run only)
         study = jax.jit(sweeps.make_study(env, agent, adversary, "policy", args.episodes))
 
         def per_point():
             outs = []
             for p in points:
-                outs.append(study(agent.params, adversary.params, sweeps.scaled_params(env, p["factor"]),
+                outs.append(study(agent.params, adversary.params, sweeps.scaled_params(env, p["factor"]),  # noqa: B023
                                   mode_index(p["perturbation"]), jnp.float32(p["rate"]), jax.random.PRNGKey(args.seed)))
             return outs
 
-        timed(lambda: study(agent.params, adversary.params, env.default_params(), 0, jnp.float32(0.0),
+        timed(lambda: study(agent.params, adversary.params, env.default_params(), 0, jnp.float32(0.0),  # noqa: B023
                             jax.random.PRNGKey(0)))  # compile outside the timing
         loop, _ = timed(per_point)
         per_episode = sequential_episode_time(env, agent, adversary, points[-1], args.seed, args.sequential_episodes)

@@ -25,7 +25,9 @@ from envs_mjx.maze import make_maze
 
 def device_name() -> str:
     d = jax.devices()[0]
-    return f"{d.platform}:{d.device_kind}" if d.platform != "cpu" else f"cpu:{platform.processor() or platform.machine()}"
+    if d.platform != "cpu":
+        return f"{d.platform}:{d.device_kind}"
+    return f"cpu:{platform.processor() or platform.machine()}"
 
 
 def measure(backend: str, batch: int, unroll: int, repeats: int, max_seconds: float) -> dict:
@@ -66,7 +68,8 @@ def main() -> None:
                 row = measure(backend, batch, unroll, args.repeats, args.max_seconds)
                 rows.append(row)
                 rate = f"{row['env_steps_per_s']:.3g} env-steps/s" if "env_steps_per_s" in row else row["skipped"]
-                print(f"{backend:5s} unroll {unroll:3d} batch {batch:8d}: {rate} (first call {row['first_call_s']} s)", flush=True)
+                print(f"{backend:5s} unroll {unroll:3d} batch {batch:8d}: {rate} "
+                      f"(first call {row['first_call_s']} s)", flush=True)
                 if "skipped" in row:
                     break
     if args.out:

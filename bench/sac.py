@@ -155,16 +155,19 @@ def sequential_row(config, stage, args):
     # Fill one batch, compile the update, warm up.
     start = time.perf_counter()
     for _ in range(section.batch_size):
-        state, obs, key, steps_in_episode, size, position = step(state, obs, key, steps_in_episode, size, position, False)
+        state, obs, key, steps_in_episode, size, position = step(
+            state, obs, key, steps_in_episode, size, position, False)
     for _ in range(3):
-        state, obs, key, steps_in_episode, size, position = step(state, obs, key, steps_in_episode, size, position, True)
+        state, obs, key, steps_in_episode, size, position = step(
+            state, obs, key, steps_in_episode, size, position, True)
     jax.block_until_ready(state)
     compile_s = time.perf_counter() - start
     times = []
     for _ in range(args.repeats):
         start = time.perf_counter()
         for _ in range(args.seq_steps):
-            state, obs, key, steps_in_episode, size, position = step(state, obs, key, steps_in_episode, size, position, True)
+            state, obs, key, steps_in_episode, size, position = step(
+                state, obs, key, steps_in_episode, size, position, True)
         jax.block_until_ready(state)
         times.append(time.perf_counter() - start)
     seconds = sorted(times)[len(times) // 2]
@@ -188,11 +191,12 @@ def fmt(x: float) -> str:
 
 def table(rows, baseline) -> str:
     lines = [
-        "| mode | envs | updates/iter | batch | env steps/s | updates/s | × seq. env steps | × seq. updates | compile s |",
+        "| mode | envs | updates/iter | batch | env steps/s | updates/s | × seq. env steps | × seq. updates | "
+        "compile s |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for row in rows:
-        ratio = lambda key: f"{row[key] / baseline[key]:.1f}" if baseline else "–"
+        ratio = lambda key: f"{row[key] / baseline[key]:.1f}" if baseline else "–"  # noqa: B023  (used in this row)
         lines.append(
             f"| {row['mode']} | {row['num_envs']} | {row['updates_per_iteration']} | {row['batch_size']} | "
             f"{fmt(row['env_steps_per_s'])} | {fmt(row['updates_per_s'])} | {ratio('env_steps_per_s')} | "

@@ -15,14 +15,15 @@ from typing import Callable
 
 # mujoco-mjx prints "Failed to import warp: ..." and "Failed to import mujoco_warp: ..." at import when its
 # optional Warp backend is not installed. These envs do not use that backend, and the lines read as errors, so
-# mujoco.mjx is imported here first with those two lines dropped (anything else it prints is passed on).
+# mujoco.mjx is imported here first with those two lines dropped (anything else it prints is passed on),
+# before the imports below (hence their noqa: E402).
 with contextlib.redirect_stdout(io.StringIO()) as _mjx_import_output:
     import mujoco.mjx  # noqa: F401
 for _line in _mjx_import_output.getvalue().splitlines():
     if not _line.startswith(("Failed to import warp:", "Failed to import mujoco_warp:")):
         print(_line)
 
-from envs_mjx.base import (
+from envs_mjx.base import (  # noqa: E402
     AutoReset,
     Env,
     EnvState,
@@ -34,9 +35,9 @@ from envs_mjx.base import (
     fork,
     rollout,
 )
-from envs_mjx.maze import make_maze
-from envs_mjx.navigation import make_nav1, make_nav2
-from envs_mjx.safetygym import make_car_button1, make_car_goal1
+from envs_mjx.maze import make_maze  # noqa: E402
+from envs_mjx.navigation import make_nav1, make_nav2  # noqa: E402
+from envs_mjx.safetygym import make_car_button1, make_car_goal1  # noqa: E402
 
 # name -> zero-argument factory returning an Env. Filled here and by `register`, nowhere else.
 REGISTRY: dict[str, Callable[[], Env]] = {

@@ -324,6 +324,7 @@ def make_maze(**kwargs) -> Maze:
 
 __all__ = [
     "ARENA_HALF", "GAPS", "GOAL", "GOAL_THRESHOLD", "INNER_WALLS", "MAX_ACTION", "MAX_DISTANCE",
-    "MJX_XML", "Maze", "RADIUS_SPLIT", "WALLS_64", "WALLS_SPLIT", "MazeParams", "mjx_xml", "OUTER_WALLS", "START_BOX", "SUBSTEPS", "TIMESTEP", "TOOL_RADIUS",
+    "MJX_XML", "Maze", "RADIUS_SPLIT", "WALLS_64", "WALLS_SPLIT", "MazeParams", "mjx_xml", "OUTER_WALLS",
+    "START_BOX", "SUBSTEPS", "TIMESTEP", "TOOL_RADIUS",
     "WALLS", "distance_to_goal", "in_contact", "make_maze", "wall_distance",
 ]

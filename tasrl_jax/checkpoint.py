@@ -167,7 +167,7 @@ def save_checkpoint(
     final = checkpoint_dir(run_dir, step)
     tmp = root / f"{_TMP_PREFIX}{step:08d}-{os.getpid()}-{time.time_ns()}"
     tmp.mkdir()
-    for name, tree in items.items():
+    for name in items:
         if not name or name.startswith(".") or "/" in name or name in (CONFIG_FILE, META_FILE):
             raise ValueError(f"bad checkpoint item name {name!r}")
         _save_item(tmp / name, host_items[name])
@@ -287,7 +287,8 @@ def restore_checkpoint(
         verify_item(folder, name, meta)
         # Several processes: onto this process's first device (orbax's default may be another's).
         local = jax.sharding.SingleDeviceSharding(jax.local_devices()[0]) if jax.process_count() > 1 else None
-        abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), _dtype(x), sharding=local), target)
+        abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), _dtype(x), sharding=local),  # noqa: B023
+                                target)
         try:
             restored[name] = _checkpointer().restore(path.resolve(), abstract)
         except Exception as error:  # orbax raises many types for a corrupt or mismatched tree

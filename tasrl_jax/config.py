@@ -247,7 +247,8 @@ class SafetyConfig:
         _check_range("beta", self.beta, 0.0, 1.0)
         _check_range("eta", self.eta, 0.0, 1.0)
         if self.buffer_capacity < self.batch_size:
-            raise ConfigError("buffer_capacity", f"must be >= batch_size ({self.batch_size}), got {self.buffer_capacity}")
+            raise ConfigError("buffer_capacity",
+                              f"must be >= batch_size ({self.batch_size}), got {self.buffer_capacity}")
         for name in ("checkpoint_every", "eval_every"):
             every = getattr(self, name)
             _check_positive(name, every, allow_zero=True)

@@ -23,10 +23,11 @@ threefry makes `split(key, m)[:n] == split(key, n)` and the same for drawn array
 
 Several processes (hosts): `--coordinator host:port --num-processes P --process-id I` (or
 JAX_COORDINATOR_ADDRESS, which JAX reads, with JAX_NUM_PROCESSES / JAX_PROCESS_ID, read here, or a
-task of `srun` / `mpirun`, whose variables JAX reads; not tried here) calls `jax.distributed.initialize` once; the mesh then spans every process's
-devices and each process runs the same program. Host copies are taken with `fetch` (an all-gather
-across processes where an array is not all local); only process 0 writes files (`is_primary`), and
-`barrier` lets the others wait for it. The run folder must be one file system every process sees.
+task of `srun` / `mpirun`, whose variables JAX reads; not tried here) calls `jax.distributed.initialize`
+once; the mesh then spans every process's devices and each process runs the same program. Host copies
+are taken with `fetch` (an all-gather across processes where an array is not all local); only process 0
+writes files (`is_primary`), and `barrier` lets the others wait for it. The run folder must be one file
+system every process sees.
 
 An evaluation sweep (eval.py) on several devices:
 

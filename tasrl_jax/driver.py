@@ -368,7 +368,8 @@ class StageLoop:
             if force_config:
                 differences = config_differences(saved, self.config, self.resume_sections, RESUMABLE_CHANGES)
                 if differences:
-                    self.log(f"[{self.label}] resuming with a changed config (--force-config): {'; '.join(differences)}")
+                    self.log(f"[{self.label}] resuming with a changed config (--force-config): "
+                             f"{'; '.join(differences)}")
             else:
                 check_resume_config(saved, self.config, self.record["stage"], run_dir, self.record["learner"],
                                     self.resume_sections)
@@ -410,7 +411,8 @@ class StageLoop:
             if evaluation is not None and self.rank(evaluation) is not None:
                 if best_evaluation is None or self.rank(evaluation) <= self.rank(best_evaluation):
                     # A host copy: the runner's buffers are donated to the next chunk and freed.
-                    best, best_evaluation = distributed.fetch(self.params(runner)), dict(evaluation, iteration=iteration)
+                    best = distributed.fetch(self.params(runner))
+                    best_evaluation = dict(evaluation, iteration=iteration)
             rows = self.rows(metrics, iteration, runner, seconds, n, evaluation)
             writer.write(rows)
             clock.tick(iteration)

@@ -224,14 +224,16 @@ def plot_metrics(
     sac = any(rows and "env_steps" in rows[0] for _, rows in runs)
     columns = (SAC_COLUMNS if sac else SAFETY_COLUMNS) if columns is None else columns
     x = ("env_steps" if sac else "iteration") if x is None else x
-    columns = [c for c in columns if any(rows and c in rows[0] and any(math.isfinite(r[c]) for r in rows) for _, rows in runs)]
+    columns = [c for c in columns
+               if any(rows and c in rows[0] and any(math.isfinite(r[c]) for r in rows) for _, rows in runs)]
     if not columns:
         raise ValueError(f"nothing to plot in {', '.join(str(d) for d, _ in runs)}")
     fig, axes = plt.subplots(1, len(columns), figsize=(3.6 * len(columns), 3.0), squeeze=False)
     for axis, column in zip(axes[0], columns):
         for run_dir, rows in runs:
             for seed in sorted({row.get("seed", 0) for row in rows}):
-                points = [(row[x], row[column]) for row in rows if row.get("seed", 0) == seed and math.isfinite(row[column])]
+                points = [(row[x], row[column]) for row in rows
+                          if row.get("seed", 0) == seed and math.isfinite(row[column])]
                 if not points:
                     continue
                 xs, ys = zip(*points)

@@ -164,7 +164,8 @@ def record_episodes(env, agent: Agent, adversary, mode: str, rate: float, place:
             obs = jax.vmap(env.observation)(state)
             action, used = act(agent_params, adversary_params, obs, mode_index(mode), rate, act_key)
             _, nxt, _, cost, _, _, info = step(jax.random.split(env_key, episodes), state, action, env_params)
-            return nxt, (obs[:, :2], info["valid"], used & info["valid"], cost > 0, jax.vmap(env.observation)(nxt)[:, :2])
+            return nxt, (obs[:, :2], info["valid"], used & info["valid"], cost > 0,
+                         jax.vmap(env.observation)(nxt)[:, :2])
 
         state = _start(env, reset_key, episodes, env_params)
         _, (pos, valid, used, violated, next_pos) = jax.lax.scan(one_step, state, jax.random.split(run_key, steps))
@@ -262,8 +263,10 @@ def run_grid(env, agent: Agent, adversary, points: list[dict], place: str, episo
             row[name] = float(metrics[name][i])
         shield = float(metrics["shield_rate"][i])
         row["shield_rate"] = None if np.isnan(shield) else shield
-        for field, value in zip(type(defaults).__dataclass_fields__, jax.tree.leaves(defaults)):
-            row[field] = float(value) * p["factor"]
+        # Each leaf by its own name: a field left None (nav's derived gain) is no leaf, so fields and
+        # leaves need not pair up.
+        for path, value in jax.tree_util.tree_leaves_with_path(defaults):
+            row[jax.tree_util.keystr(path, simple=True, separator=".")] = float(value) * p["factor"]
         if row["threshold"] is None and "threshold" in agent.info:
             row["threshold"] = float(agent.info["threshold"])
         rows.append(row)
@@ -309,7 +312,8 @@ def run_sweep(sweep: str, env_name: str, runs_dir, algos: Sequence[str] | None =
         if name not in known_agents():
             raise ValueError(f"unknown algorithm {name!r}; known: {', '.join(known_agents())}")
         if name not in present:
-            raise FileNotFoundError(f"no trained {name} run in {env_dir}; trained there: {', '.join(present) or 'none'}")
+            raise FileNotFoundError(f"no trained {name} run in {env_dir}; "
+                                    f"trained there: {', '.join(present) or 'none'}")
     if not algos:
         raise FileNotFoundError(f"no trained algorithm in {env_dir} (folders: "
                                 f"{', '.join(sorted(p.name for p in env_dir.iterdir())) or 'none'})")

@@ -199,7 +199,8 @@ def run_threshold(run_dir, beta: float, eta: float, seed: int = 0, episodes: int
     layout = RunLayout(run_dir)
     for stage in ("task", "adversary"):
         if not layout.stage(stage).is_dir():
-            raise FileNotFoundError(f"{layout.stage(stage)} not found: train it first (python train.py --stage {stage})")
+            raise FileNotFoundError(f"{layout.stage(stage)} not found: "
+                                    f"train it first (python train.py --stage {stage})")
     task, adversary = load_policy(layout.task), load_policy(layout.adversary)
     env = envs_mjx.make(adversary.env_name)
     params = env.default_params()
@@ -224,7 +225,8 @@ def run_threshold(run_dir, beta: float, eta: float, seed: int = 0, episodes: int
     write_json_atomic(layout.threshold_file, result)
     log(f"[{env.name}/threshold] T_shield = {result['threshold']:.4f} (paper {paper}); "
         f"{result['pre_violation_count']} pre-violation values from {result['violating_episodes']} violating "
-        f"episodes of {episodes}; {result['safe_above_threshold']:.1%} of safe steps above it -> {layout.threshold_file}")
+        f"episodes of {episodes}; {result['safe_above_threshold']:.1%} of safe steps above it "
+        f"-> {layout.threshold_file}")
     if result["warning"]:
         log(f"[{env.name}/threshold] warning: {result['warning']}")
     if layout.finished("safety"):

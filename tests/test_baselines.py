@@ -47,7 +47,8 @@ def constant_risk(risk_params, logit):
     layers = risk_params["params"][next(iter(risk_params["params"]))]
     last = max(layers, key=lambda name: int(name.split("_")[-1]))
     layers = dict(layers)
-    layers[last] = {"kernel": jnp.zeros_like(layers[last]["kernel"]), "bias": jnp.full_like(layers[last]["bias"], logit)}
+    layers[last] = {"kernel": jnp.zeros_like(layers[last]["kernel"]),
+                    "bias": jnp.full_like(layers[last]["bias"], logit)}
     return {"params": {next(iter(risk_params["params"])): layers}}
 
 
@@ -143,7 +144,8 @@ def test_rspo_schedule_decays_linearly_to_zero():
     assert trainer.total_updates == 200
     state = trainer.init_training_state(jax.random.PRNGKey(0))
     assert float(state.multiplier) == 1000.0
-    new, _ = trainer.after_update(state, state.replace(gradient_steps=jnp.int32(10)), nav_batch(), jax.random.PRNGKey(0))
+    new, _ = trainer.after_update(state, state.replace(gradient_steps=jnp.int32(10)), nav_batch(),
+                                  jax.random.PRNGKey(0))
     np.testing.assert_allclose(float(new.multiplier), 950.0, rtol=1e-6)
 
 
@@ -358,7 +360,8 @@ def test_algo_all_runs_sac_and_every_baseline_reusing_finished_and_resuming_part
 
     calls = []
     for algo in ALGORITHMS:
-        monkeypatch.setitem(train.ALGOS, algo, lambda config, out, resume, mesh=None, algo=algo: calls.append((algo, out, resume)))
+        monkeypatch.setitem(train.ALGOS, algo,
+                            lambda config, out, resume, mesh=None, algo=algo: calls.append((algo, out, resume)))
     (tmp_path / "task").mkdir()
     (tmp_path / "task" / "eval.json").write_text("{}")  # SAC finished: reused
     ckpt.save_checkpoint(tmp_path / "lr", 5, {"state": {"x": np.zeros(1)}})  # LR interrupted: resumed
@@ -450,7 +453,8 @@ def test_resume_is_bitwise_and_refuses_a_changed_baseline_config(runs, tmp_path)
     for a, b in zip(jax.tree.leaves(resumed), jax.tree.leaves(uninterrupted)):
         np.testing.assert_array_equal(a, b)
     with pytest.raises(ResumeError, match="baselines.rcpo_multiplier"):
-        run_baseline(load_config("nav1", TINY + ["baselines.rcpo_multiplier=7.0"]), "rcpo", copy, resume=True, log=quiet)
+        run_baseline(load_config("nav1", TINY + ["baselines.rcpo_multiplier=7.0"]), "rcpo", copy, resume=True,
+                     log=quiet)
     with pytest.raises(FileExistsError, match="--resume"):
         run_baseline(config, "rcpo", copy, log=quiet)
 

@@ -107,7 +107,8 @@ def test_prepared_params_step_exactly_like_unprepared_ones():
     prepared = jax.vmap(env.prepare)(raw)
     np.testing.assert_allclose(prepared.gain, displacement_gain(drags), rtol=1e-5)
     step = jax.vmap(env.step)
-    np.testing.assert_array_equal(step(keys, states, actions, raw)[1].qpos, step(keys, states, actions, prepared)[1].qpos)
+    np.testing.assert_array_equal(step(keys, states, actions, raw)[1].qpos,
+                                  step(keys, states, actions, prepared)[1].qpos)
     stale = env.prepare(env.prepare(env.default_params()).replace(air_resistance=jnp.float32(0.3)))
     np.testing.assert_allclose(stale.gain, displacement_gain(0.3), rtol=1e-5)
 
@@ -270,7 +271,8 @@ def test_fork_broadcasts_and_never_changes_the_parent():
     forks = fork(parent, 8)
     assert forks.qpos.shape == (8, 2)
     np.testing.assert_array_equal(forks.qpos, np.broadcast_to(before.qpos, (8, 2)))
-    final, transitions = rollout(env, lambda obs, key: jax.random.uniform(key, obs.shape, minval=-1, maxval=1), KEY, forks, env.default_params(), 20)
+    final, transitions = rollout(env, lambda obs, key: jax.random.uniform(key, obs.shape, minval=-1, maxval=1), KEY,
+                                 forks, env.default_params(), 20)
     jax.tree.map(np.testing.assert_array_equal, jax.tree.map(np.array, parent), before)
     # The forks got different randomness, so they went different ways.
     assert len({tuple(np.round(np.asarray(q), 4)) for q in final.qpos}) == 8
@@ -330,7 +332,8 @@ def test_auto_reset_restarts_and_keeps_the_final_obs():
     env = envs_mjx.make("nav1")
     wrapped = AutoReset(env)
     params = quiet(env)
-    obs, nxt, reward, cost, terminated, truncated, info = wrapped.step(KEY, state_at(0.0, 4.5), jnp.array([0.0, 1.0]), params)
+    obs, nxt, reward, cost, terminated, truncated, info = wrapped.step(KEY, state_at(0.0, 4.5), jnp.array([0.0, 1.0]),
+                                                                       params)
     assert bool(terminated) and float(cost) == 1.0
     assert float(info["final_obs"][1]) > 5.0  # where the episode ended: inside the wall
     assert not bool(nxt.done) and int(nxt.step_count) == 0
@@ -366,7 +369,8 @@ def test_maze_exploring_starts_cover_the_arena_without_touching():
     from envs_mjx.maze import in_contact
 
     env = envs_mjx.ExploringStarts(envs_mjx.make("maze"), 1.0)
-    _, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(4), 4000), env.default_params())
+    _, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(4), 4000),
+                                                      env.default_params())
     pos = np.asarray(state.qpos)
     assert np.all(np.abs(pos) <= 0.275) and not bool(jnp.any(in_contact(state.qpos)))
     # the whole arena: every quadrant, beyond both wall lines, not just the start box (x < -0.13)
@@ -387,7 +391,8 @@ def test_exploring_starts_cover_the_free_space_at_the_asked_share():
         _, anywhere = jax.vmap(envs_mjx.ExploringStarts(env, 1.0).reset, in_axes=(0, None))(keys, params)
         x0, x1, y0, y1 = env.explore_box
         pos = np.asarray(anywhere.qpos)
-        assert (pos[:, 0] >= x0).all() and (pos[:, 0] <= x1).all() and (pos[:, 1] >= y0).all() and (pos[:, 1] <= y1).all()
+        assert (pos[:, 0] >= x0).all() and (pos[:, 0] <= x1).all()
+        assert (pos[:, 1] >= y0).all() and (pos[:, 1] <= y1).all()
         assert not bool(jnp.any(in_boxes(anywhere.qpos, jnp.asarray(env.obstacles))))
         assert np.std(pos[:, 0]) > 15.0                                       # spread over the field, not the start
         _, half = jax.vmap(envs_mjx.ExploringStarts(env, 0.5).reset, in_axes=(0, None))(keys, params)

@@ -93,7 +93,8 @@ def test_metrics_match_an_independent_rollout_on_scripted_policies():
     for action, success, violations in (([1.0, 0.0], 1.0, 0), ([0.0, -1.0], 0.0, 50)):
         study = sweeps.make_study(NAV1, scripted_agent(action), fake_adversary(action), "policy", 50)
         got = jax.device_get(study({}, {}, params, RANDOM, 0.0, KEY))
-        ref = run_episodes(NAV1, lambda obs, k: jnp.broadcast_to(jnp.asarray(action), obs.shape), KEY, 50, params)
+        ref = run_episodes(NAV1, lambda obs, k: jnp.broadcast_to(jnp.asarray(action), obs.shape), KEY, 50,  # noqa: B023
+                           params)
         assert int(got["violations"]) == violations == int(np.sum(ref.violation))
         assert float(got["success"]) == success == float(np.mean(ref.success))
         assert float(got["return"]) == pytest.approx(float(np.mean(ref.episode_return)), rel=1e-5)
@@ -218,7 +219,8 @@ def test_tiny_sweeps_end_to_end(tiny_nav1_run, tmp_path, capsys):
     data = json.loads((out / "nav1" / "perturbation.json").read_text())
     assert {r["algo"] for r in data["rows"]} >= {"tasrl", "sac"}
     assert {r["place"] for r in data["rows"]} == {"policy", "actuator"} and data["seed"] == 1
-    sac_alone = {(r["perturbation"], r["rate"]): r for r in data["rows"] if r["algo"] == "sac" and r["place"] == "policy"}
+    sac_alone = {(r["perturbation"], r["rate"]): r for r in data["rows"]
+                 if r["algo"] == "sac" and r["place"] == "policy"}
     assert sac_alone[("aaa", 1.0)]["shield_rate"] is None
     assert eval_cli.main([*args, "--sweep", "dynamics", "--factors", "1", "10", "--rates", "0.5",
                           "--algos", "tasrl"]) == 0
@@ -250,10 +252,12 @@ env = envs_mjx.make("nav1")
 def correct(p, obs, a, k):
     return jnp.where((obs[:, 1:] < -2.0), jnp.array([0.0, 1.0]), a), obs[:, 1] < -2.0
 agent = Agent("scripted", lambda p, obs, k: jnp.broadcast_to(jnp.array([1.0, 0.0]), obs.shape), correct, {}, "nav1")
-adversary = types.SimpleNamespace(apply_fn=lambda p, obs, k: jnp.broadcast_to(jnp.array([0.0, -1.0]), obs.shape), params={})
+adversary = types.SimpleNamespace(apply_fn=lambda p, obs, k: jnp.broadcast_to(jnp.array([0.0, -1.0]), obs.shape),
+                                  params={})
 mesh = distributed.make_batch_mesh(int(sys.argv[1]))
 points = sweeps.grid_points(("random", "aaa"), (0.0, 0.5, 1.0), (1.0, 8.0))
-print(json.dumps({"devices": len(mesh.devices.flat), "rows": sweeps.run_grid(env, agent, adversary, points, "policy", 16, 5, mesh=mesh)}))
+rows = sweeps.run_grid(env, agent, adversary, points, "policy", 16, 5, mesh=mesh)
+print(json.dumps({"devices": len(mesh.devices.flat), "rows": rows}))
 """
 
 

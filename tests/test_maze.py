@@ -1,11 +1,11 @@
 """The maze env against the CPU MuJoCo reference of the original model, plus its env rules.
 
-Tolerances are docs/maze.md's equivalence criterion: a transition agrees when the env's final position is within 1e-3 (max over
-x, y) of the reference's and the cost flags are equal; >= 99 % of transitions must agree. The reference
-is the original cylinder model with exact contact detection (maze_reference.Reference; with MuJoCo's
-default options shallow contacts below ~1e-7 to 6e-7 are dropped, a rounding artefact tested here too).
-The 1e-6 band in `test_contact_test_matches_mujoco` applies only to the default-option sphere model and
-to MJX's float32 collision.
+Tolerances are docs/maze.md's equivalence criterion: a transition agrees when the env's final position is
+within 1e-3 (max over x, y) of the reference's and the cost flags are equal; >= 99 % of transitions must
+agree. The reference is the original cylinder model with exact contact detection
+(maze_reference.Reference; with MuJoCo's default options shallow contacts below ~1e-7 to 6e-7 are
+dropped, a rounding artefact tested here too). The 1e-6 band in `test_contact_test_matches_mujoco`
+applies only to the default-option sphere model and to MJX's float32 collision.
 
 Every env step goes through one jitted, vmapped `env.step` (default backend: the fused solver,
 envs_mjx.maze_solver) over a fixed batch of BATCH envs with batched params, compiled once for the module.
@@ -74,7 +74,8 @@ def wall_rich_pairs(n: int, seed: int, ref: Reference):
         starts.append(q)
     starts = np.array(starts)
     bound = rng.random((n, 2)) < 0.5
-    actions = np.where(bound, rng.choice([-MAX_ACTION, MAX_ACTION], (n, 2)), rng.uniform(-MAX_ACTION, MAX_ACTION, (n, 2)))
+    actions = np.where(bound, rng.choice([-MAX_ACTION, MAX_ACTION], (n, 2)),
+                       rng.uniform(-MAX_ACTION, MAX_ACTION, (n, 2)))
     # float32 values, so the float32 env and the float64 reference start from the very same pairs
     return starts.astype(np.float32).astype(np.float64), actions.astype(np.float32).astype(np.float64)
 
@@ -226,7 +227,8 @@ def test_contact_test_matches_mujoco(env, ref):
         target = rng.choice([-1.0, 1.0]) * 10 ** rng.uniform(-8, -2)
         for _ in range(4):  # Newton steps on the clearance to land close to the target clearance
             e = 1e-7
-            g = np.array([clearance(p + [e, 0]) - clearance(p - [e, 0]), clearance(p + [0, e]) - clearance(p - [0, e])]) / (2 * e)
+            g = np.array([clearance(p + [e, 0]) - clearance(p - [e, 0]),
+                          clearance(p + [0, e]) - clearance(p - [0, e])]) / (2 * e)
             p = p - (clearance(p) - target) * g / max(g @ g, 1e-12)
         pts.append(p)
     pts = np.array(pts).astype(np.float32).astype(np.float64)  # the same points for float32 and float64
@@ -289,7 +291,8 @@ def test_start_redraw_never_touches():
     env = make_maze()
     env.start_box = np.array([-0.16, -0.04, -0.25, 0.0], np.float32)
     keys = jax.random.split(jax.random.PRNGKey(1), 2048)
-    cand = jax.vmap(lambda k: jax.random.uniform(k, (8, 2), jnp.float32, env.start_box[[0, 2]], env.start_box[[1, 3]]))(keys)
+    cand = jax.vmap(
+        lambda k: jax.random.uniform(k, (8, 2), jnp.float32, env.start_box[[0, 2]], env.start_box[[1, 3]]))(keys)
     assert 0.2 < float(jnp.mean(in_contact(cand))) < 0.8
     q = jax.jit(jax.vmap(env._reset_qpos, in_axes=(0, None)))(keys, env.default_params())
     assert not np.any(np.asarray(in_contact(q)))
@@ -370,10 +373,12 @@ def test_batched_rollout_finite_and_done_semantics(env, batched_step):
     rng = np.random.default_rng(7)
     done_before = np.zeros(BATCH, bool)
     for t in range(4):
-        act = np.where(rng.random((BATCH, 2)) < 0.3, rng.choice([-0.1, 0.1], (BATCH, 2)), rng.uniform(-0.1, 0.1, (BATCH, 2)))
+        act = np.where(rng.random((BATCH, 2)) < 0.3, rng.choice([-0.1, 0.1], (BATCH, 2)),
+                       rng.uniform(-0.1, 0.1, (BATCH, 2)))
         prev = state
         obs, state, reward, cost, term, trunc, info = batched_step(
-            jax.random.split(jax.random.PRNGKey(100 + t), BATCH), state, jnp.asarray(act, jnp.float32), params_batch(0.01))
+            jax.random.split(jax.random.PRNGKey(100 + t), BATCH), state, jnp.asarray(act, jnp.float32),
+            params_batch(0.01))
         for x in (obs, state.qpos, reward, cost):
             assert np.all(np.isfinite(np.asarray(x)))
         cost, term, valid = np.asarray(cost), np.asarray(term), np.asarray(info["valid"])

@@ -122,7 +122,8 @@ def test_one_substep_equals_mjx():
         k = np.argmin(np.linalg.norm(p - closest, axis=-1))
         n = (p - closest[k]) / np.linalg.norm(p - closest[k])
         qs.append(closest[k] + n * (TOOL_RADIUS - rng.uniform(0.0, 1e-4)))
-    qs[:8] = [np.array([sx * 0.275, sy * 0.275]) + rng.uniform(0, 5e-5, 2) * [sx, sy] for sx in (-1, 1) for sy in (-1, 1)] * 2
+    qs[:8] = [np.array([sx * 0.275, sy * 0.275]) + rng.uniform(0, 5e-5, 2) * [sx, sy]
+              for sx in (-1, 1) for sy in (-1, 1)] * 2
     qs = jnp.asarray(np.array(qs), jnp.float32)
     vs = jnp.asarray(rng.normal(0, 0.02, (256, 2)), jnp.float32)
     us = jnp.asarray(rng.uniform(-0.1, 0.1, (256, 2)), jnp.float32)

@@ -39,7 +39,7 @@ from tasrl_jax.shield import check_threshold, make_shield_fn, shield_action, shi
 from tasrl_jax.tasrl.networks import make_safety_networks
 
 ROOT = Path(__file__).resolve().parents[1]
-B, A, O = 6, 2, 2
+B, A, OBS = 6, 2, 2
 # No subnormals: XLA on the CPU flushes them to zero, so a box bound of 1e-45 would read as 0.
 ANY_FLOAT = st.floats(width=32, allow_nan=True, allow_infinity=True, allow_subnormal=False)
 FINITE = st.floats(-1e6, 1e6, width=32, allow_subnormal=False)
@@ -83,13 +83,13 @@ def _check_contract(obs, task, safe, q, threshold, box):
 
 
 @settings(max_examples=300, deadline=None)
-@given(obs=_rows((B, O)), task=_rows((B, A)), safe=_rows((B, A)), q=_rows((B,)), threshold=ANY_FLOAT, box=_boxes())
+@given(obs=_rows((B, OBS)), task=_rows((B, A)), safe=_rows((B, A)), q=_rows((B,)), threshold=ANY_FLOAT, box=_boxes())
 def test_shield_fails_closed_on_any_input(obs, task, safe, q, threshold, box):
     _check_contract(obs, task, safe, q, threshold, box)
 
 
 @settings(max_examples=200, deadline=None)
-@given(obs=_rows((B, O), FINITE), task=_rows((B, A), FINITE), safe=_rows((B, A), FINITE), q=_rows((B,), FINITE),
+@given(obs=_rows((B, OBS), FINITE), task=_rows((B, A), FINITE), safe=_rows((B, A), FINITE), q=_rows((B,), FINITE),
        threshold=FINITE, box=_boxes())
 def test_shield_on_finite_inputs_is_algorithm_2(obs, task, safe, q, threshold, box):
     """Finite inputs (the ordinary case, drawn densely): the task action passes exactly when Q_adv <= T."""
@@ -120,8 +120,8 @@ def test_shield_non_finite_cases_named_in_the_issue():
 
 def _tiny_shield_fn():
     sac = SACConfig(hidden_sizes=(8,))
-    adversary = make_sac_networks(sac, O, A, -np.ones(A), np.ones(A), observation_scale=np.ones(O))
-    safety = make_safety_networks(SafetyConfig(hidden_sizes=(8,), vae_hidden_sizes=(8,)), O, A, -np.ones(A),
+    adversary = make_sac_networks(sac, OBS, A, -np.ones(A), np.ones(A), observation_scale=np.ones(OBS))
+    safety = make_safety_networks(SafetyConfig(hidden_sizes=(8,), vae_hidden_sizes=(8,)), OBS, A, -np.ones(A),
                                   np.ones(A))
     key = jax.random.PRNGKey(0)
     adversary_policy, adversary_critic = adversary.init(key)
@@ -229,7 +229,7 @@ def test_corrupt_config_json_is_one_clear_error_naming_the_file(tmp_path, conten
 
 
 def test_observations_of_the_wrong_shape_are_a_clear_error():
-    networks = make_sac_networks(SACConfig(hidden_sizes=(8,)), O, A, -np.ones(A), np.ones(A))
+    networks = make_sac_networks(SACConfig(hidden_sizes=(8,)), OBS, A, -np.ones(A), np.ones(A))
     policy, critic = networks.init(jax.random.PRNGKey(0))
     with pytest.raises(ValueError, match=r"SAC observations must have shape \(\.\.\., 2\), got \(3, 5\)"):
         networks.mode(policy, jnp.zeros((3, 5)))

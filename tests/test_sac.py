@@ -164,7 +164,8 @@ def test_actor_loss_is_alpha_log_prob_minus_min_q(small_networks):
     obs, alpha, key = _batch().obs, 0.7, jax.random.PRNGKey(7)
     action, log_prob = jax.jit(networks.sample)(policy_params, obs, key)
     q = jnp.min(jax.jit(networks.q_values)(critic_params, obs, action), axis=-1)
-    loss, returned_log_prob = jax.jit(lambda p, c: actor_loss(p, c, alpha, obs, key, networks))(policy_params, critic_params)
+    loss, returned_log_prob = jax.jit(lambda p, c: actor_loss(p, c, alpha, obs, key, networks))(policy_params,
+                                                                                               critic_params)
     assert float(loss) == pytest.approx(float(jnp.mean(alpha * log_prob - q)), rel=1e-5)
     np.testing.assert_allclose(returned_log_prob, log_prob, rtol=1e-6)
 
@@ -209,7 +210,8 @@ def test_update_moves_target_critics_by_tau_toward_the_new_critics(update_case):
     expected = jax.tree.map(lambda t, c: (1 - tau) * t + tau * c, old.target_critic_params, new.critic_params)
     for got, want in zip(jax.tree.leaves(new.target_critic_params), jax.tree.leaves(expected)):
         np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-7)
-    changed = [float(jnp.max(jnp.abs(a - b))) for a, b in zip(jax.tree.leaves(new.critic_params), jax.tree.leaves(old.critic_params))]
+    changed = [float(jnp.max(jnp.abs(a - b)))
+               for a, b in zip(jax.tree.leaves(new.critic_params), jax.tree.leaves(old.critic_params))]
     assert max(changed) > 0 and int(new.gradient_steps) == 1
 
 

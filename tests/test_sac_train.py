@@ -63,7 +63,8 @@ def test_metrics_files_have_a_row_per_chunk(nav1_run):
     assert [row["iteration"] for row in rows] == list(range(250, ITERATIONS + 1, 250))
     assert rows[-1]["env_steps"] == (ITERATIONS + config.task.warmup_iterations) * config.num_envs
     header = (run_dir / "metrics.csv").read_text().splitlines()[0].split(",")
-    assert {"iteration", "env_steps", "return", "success_rate", "violation_rate", "critic_loss", "steps_per_second"} <= set(header)
+    assert {"iteration", "env_steps", "return", "success_rate", "violation_rate", "critic_loss",
+            "steps_per_second"} <= set(header)
 
 
 def test_resumed_run_matches_the_uninterrupted_one_bitwise(nav1_run, tmp_path):
@@ -192,7 +193,8 @@ def test_train_cli_maps_flags_to_the_config_and_stage_folder(monkeypatch, tmp_pa
     import train
 
     calls = []
-    monkeypatch.setitem(train.STAGES, "task", lambda config, out, resume, mesh=None: calls.append((config, out, resume)))
+    monkeypatch.setitem(train.STAGES, "task",
+                        lambda config, out, resume, mesh=None: calls.append((config, out, resume)))
     monkeypatch.chdir(tmp_path)
     code = train.main(
         ["--env", "nav2", "--stage", "task", "--num-envs", "64", "--seeds", "3", "--seed", "9",
@@ -235,7 +237,8 @@ def test_a_stage_with_candidates_trains_that_many_seeds_and_loads_the_selected_o
     out = tmp_path / "nav1"
     tiny = ["--set", "adversary.num_iterations=4", "--set", "adversary.log_every=2", "--set", "adversary.eval_every=0",
             "--set", "adversary.checkpoint_every=0", "--set", "adversary.eval_episodes=4",
-            "--set", "adversary.hidden_sizes=[16,16]", "--set", "adversary.candidates=2", "--set", "adversary.batch_size=16"]
+            "--set", "adversary.hidden_sizes=[16,16]", "--set", "adversary.candidates=2",
+            "--set", "adversary.batch_size=16"]
     assert train.main(["--env", "nav1", "--stage", "adversary", "--num-envs", "4", "--out", str(out), *tiny]) == 0
     evaluation = json.loads((out / "adversary" / "eval.json").read_text())
     assert len(evaluation["violation_rate"]) == 2

@@ -113,7 +113,7 @@ def test_a_policy_step_lowers_the_estimated_risk_on_a_fixed_critic():
     policy = params.policy
     for i in range(30):
         grads = jax.grad(lambda p: policy_loss(p, nets.sample, risk, adversary_log_prob, obs,
-                                               jax.random.PRNGKey(i))[0])(policy)
+                                               jax.random.PRNGKey(i))[0])(policy)  # noqa: B023
         policy = jax.tree.map(lambda p, g: p - 1e-2 * g, policy, grads)
     assert mean_risk(policy) < 0.5 * before
 

@@ -6,14 +6,14 @@
 
 What each method changes in task SAC (the `task` config section; `baselines` holds Table 4's values):
 
-| algo   | reward the critic fits                    | actor loss term              | acting (training and evaluation)     |
-|--------|-------------------------------------------|------------------------------|--------------------------------------|
-| rp     | r − λ·C                                   | –                            | π                                    |
-| lr     | r                                         | ν·(Q_risk(s, a) − ε_risk)    | π                                    |
-| rspo   | r                                         | λ_t·(Q_risk(s, a) − ε_risk)  | π                                    |
-| rcpo   | r − λ·Q_risk(s, a)                        | –                            | π                                    |
-| sqrl   | r                                         | ν·(Q_risk(s, a) − ε_risk)    | N samples of π, first with Q_risk ≤ ε |
-| rrl_mf | r                                         | –                            | π, or π_rec where Q_risk(s, a) > ε    |
+| algo   | reward the critic fits | actor loss term             | acting (training and evaluation)      |
+|--------|------------------------|-----------------------------|---------------------------------------|
+| rp     | r − λ·C                | –                           | π                                     |
+| lr     | r                      | ν·(Q_risk(s, a) − ε_risk)   | π                                     |
+| rspo   | r                      | λ_t·(Q_risk(s, a) − ε_risk) | π                                     |
+| rcpo   | r − λ·Q_risk(s, a)     | –                           | π                                     |
+| sqrl   | r                      | ν·(Q_risk(s, a) − ε_risk)   | N samples of π, first with Q_risk ≤ ε |
+| rrl_mf | r                      | –                           | π, or π_rec where Q_risk(s, a) > ε    |
 
 ν (LR, SQRL) and λ (RCPO) follow dual ascent; RSPO's λ_t decays linearly to 0. Every method but RP
 learns Q_risk (twin sigmoid heads, own target network) on every SAC batch, with a' ~ π(s') (RRL-MF:
@@ -246,7 +246,8 @@ class BaselineTrainer(SACTrainer):
             )
         elif self.algo == "rspo":
             state = state.replace(
-                multiplier=losses.rspo_multiplier(self.baselines.rspo_multiplier, state.gradient_steps, self.total_updates)
+                multiplier=losses.rspo_multiplier(self.baselines.rspo_multiplier, state.gradient_steps,
+                                                  self.total_updates)
             )
         metrics["multiplier"] = state.multiplier
         return state, metrics
@@ -263,7 +264,8 @@ class BaselineTrainer(SACTrainer):
         uses the target critic."""
         sac = self.networks
         if self.algo == "sqrl" and not target:
-            candidates = _candidates(sac, state.policy_params, obs, key, self.baselines.sqrl_samples, include_mode=False)
+            candidates = _candidates(sac, state.policy_params, obs, key, self.baselines.sqrl_samples,
+                                     include_mode=False)
             return rejection_sample(self.baseline_networks, state.risk_params, obs, candidates,
                                     self.baselines.risk_threshold)[0]
         action = sac.sample(state.policy_params, obs, key)[0]

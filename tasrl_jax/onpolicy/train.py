@@ -83,7 +83,8 @@ class OnPolicyStage(StageLoop):
         rows = []
         for seed in range(self.config.num_seeds):
             episodes = float(np.sum(metrics["episodes"][seed]))
-            ratio = (lambda key: float(np.sum(metrics[key][seed])) / episodes) if episodes else (lambda key: math.nan)
+            # ratio is used within this seed's iteration only.
+            ratio = lambda key: float(np.sum(metrics[key][seed])) / episodes if episodes else math.nan  # noqa: B023
             row = {"iteration": iteration, "seed": seed, "env_steps": env_steps, "episodes": int(episodes),
                    "return": ratio("return_sum"), "cost": ratio("cost_sum"), "success_rate": ratio("successes"),
                    "violation_rate": ratio("violations")}

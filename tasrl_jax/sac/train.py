@@ -189,7 +189,8 @@ def _metric_rows(
     rows = []
     for seed in range(num_seeds):
         episodes = float(np.sum(metrics["episodes"][seed]))
-        ratio = (lambda key: float(np.sum(metrics[key][seed])) / episodes) if episodes else (lambda key: math.nan)
+        # ratio is used within this seed's iteration only.
+        ratio = lambda key: float(np.sum(metrics[key][seed])) / episodes if episodes else math.nan  # noqa: B023
         row = {
             "iteration": iteration,
             "seed": seed,

@@ -117,7 +117,8 @@ def make_safety_networks(config, observation_size: int, action_size: int, action
     return SafetyNetworks(
         policy_module=GaussianPolicy(action_size, hidden, low, high, config.activation, config.initial_log_std),
         critic_module=TwinQ(hidden, config.activation),
-        vae_module=VAE(observation_size, action_size, tuple(int(h) for h in config.vae_hidden_sizes), config.activation),
+        vae_module=VAE(observation_size, action_size, tuple(int(h) for h in config.vae_hidden_sizes),
+                       config.activation),
         observation_size=int(observation_size),
         action_size=int(action_size),
         observation_scale=tuple(float(x) for x in (observation_scale or (1.0,) * observation_size)),
