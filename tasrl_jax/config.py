@@ -22,9 +22,16 @@ from pathlib import Path
 from typing import Iterable, Optional
 
 import envs_mjx
-from tasrl_jax.config_io import (ConfigError, _check_choice, _check_positive, _check_range, apply_overrides,
-                                 from_dict, read_yaml)
-from tasrl_jax.config_io import config_to_dict  # noqa: F401  (part of this module's API: config.json)
+from tasrl_jax.config_io import (
+    ConfigError,
+    _check_choice,
+    _check_positive,
+    _check_range,
+    apply_overrides,
+    config_to_dict,  # noqa: F401  (part of this module's API: config.json)
+    from_dict,
+    read_yaml,
+)
 from tasrl_jax.onpolicy.config import ONPOLICY_ALGORITHMS, OnPolicyConfig
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
@@ -240,7 +247,8 @@ class SafetyConfig:
         _check_range("beta", self.beta, 0.0, 1.0)
         _check_range("eta", self.eta, 0.0, 1.0)
         if self.buffer_capacity < self.batch_size:
-            raise ConfigError("buffer_capacity", f"must be >= batch_size ({self.batch_size}), got {self.buffer_capacity}")
+            raise ConfigError("buffer_capacity",
+                              f"must be >= batch_size ({self.batch_size}), got {self.buffer_capacity}")
         for name in ("checkpoint_every", "eval_every"):
             every = getattr(self, name)
             _check_positive(name, every, allow_zero=True)

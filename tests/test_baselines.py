@@ -15,6 +15,7 @@ from tasrl_jax import checkpoint as ckpt
 from tasrl_jax.agents import available_agents, known_agents, load_agent
 from tasrl_jax.baselines import (
     ALGORITHMS,
+    losses,
     make_act_fns,
     make_baseline_trainer,
     recovery_switch,
@@ -22,12 +23,11 @@ from tasrl_jax.baselines import (
     rejection_sample,
     run_baseline,
 )
-from tasrl_jax.baselines import losses
 from tasrl_jax.config import BASELINE_ALGORITHMS, ConfigError, config_to_dict, load_config
+from tasrl_jax.driver import compiled, seed_keys
 from tasrl_jax.progress import read_metrics
 from tasrl_jax.sac import NonFiniteError
 from tasrl_jax.sac.losses import actor_loss
-from tasrl_jax.driver import compiled, seed_keys
 
 # Small networks for the probes (the rules do not depend on the sizes).
 PROBE = ["num_envs=4", "task.hidden_sizes=[16, 16]", "task.batch_size=8", "baselines.risk_hidden_sizes=[16, 16]",
@@ -47,7 +47,8 @@ def constant_risk(risk_params, logit):
     layers = risk_params["params"][next(iter(risk_params["params"]))]
     last = max(layers, key=lambda name: int(name.split("_")[-1]))
     layers = dict(layers)
-    layers[last] = {"kernel": jnp.zeros_like(layers[last]["kernel"]), "bias": jnp.full_like(layers[last]["bias"], logit)}
+    layers[last] = {"kernel": jnp.zeros_like(layers[last]["kernel"]),
+                    "bias": jnp.full_like(layers[last]["bias"], logit)}
     return {"params": {next(iter(risk_params["params"])): layers}}
 
 
@@ -143,7 +144,8 @@ def test_rspo_schedule_decays_linearly_to_zero():
     assert trainer.total_updates == 200
     state = trainer.init_training_state(jax.random.PRNGKey(0))
     assert float(state.multiplier) == 1000.0
-    new, _ = trainer.after_update(state, state.replace(gradient_steps=jnp.int32(10)), nav_batch(), jax.random.PRNGKey(0))
+    new, _ = trainer.after_update(state, state.replace(gradient_steps=jnp.int32(10)), nav_batch(),
+                                  jax.random.PRNGKey(0))
     np.testing.assert_allclose(float(new.multiplier), 950.0, rtol=1e-6)
 
 
@@ -453,7 +455,8 @@ def test_resume_is_bitwise_and_refuses_a_changed_baseline_config(runs, tmp_path)
     for a, b in zip(jax.tree.leaves(resumed), jax.tree.leaves(uninterrupted)):
         np.testing.assert_array_equal(a, b)
     with pytest.raises(ResumeError, match="baselines.rcpo_multiplier"):
-        run_baseline(load_config("nav1", TINY + ["baselines.rcpo_multiplier=7.0"]), "rcpo", copy, resume=True, log=quiet)
+        run_baseline(load_config("nav1", TINY + ["baselines.rcpo_multiplier=7.0"]), "rcpo", copy, resume=True,
+                     log=quiet)
     with pytest.raises(FileExistsError, match="--resume"):
         run_baseline(config, "rcpo", copy, log=quiet)
 

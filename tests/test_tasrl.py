@@ -13,8 +13,15 @@ from tasrl_jax.sac.networks import SACParams, make_sac_networks
 from tasrl_jax.shield import shield_action
 from tasrl_jax.tasrl.losses import SafetyTransition, critic_loss, critic_target, policy_loss, vae_loss
 from tasrl_jax.tasrl.networks import make_safety_networks
-from tasrl_jax.tasrl.trainer import (ADVERSARY, TASK, UNIFORM, FrozenAgents, SafetyTrainer, make_safety_trainer,
-                                     mix_actions)
+from tasrl_jax.tasrl.trainer import (
+    ADVERSARY,
+    TASK,
+    UNIFORM,
+    FrozenAgents,
+    SafetyTrainer,
+    make_safety_trainer,
+    mix_actions,
+)
 from tasrl_jax.threshold_rule import pick_threshold, pre_violation_mask, threshold_after_sweep
 
 KEY = jax.random.PRNGKey(0)
@@ -106,7 +113,7 @@ def test_a_policy_step_lowers_the_estimated_risk_on_a_fixed_critic():
     policy = params.policy
     for i in range(30):
         grads = jax.grad(lambda p: policy_loss(p, nets.sample, risk, adversary_log_prob, obs,
-                                               jax.random.PRNGKey(i))[0])(policy)
+                                               jax.random.PRNGKey(i))[0])(policy)  # noqa: B023
         policy = jax.tree.map(lambda p, g: p - 1e-2 * g, policy, grads)
     assert mean_risk(policy) < 0.5 * before
 
