@@ -79,8 +79,18 @@ def plan(envs, seeds: int, algos, runs: Path, extra: list[str] = ()) -> list[Ste
                 arguments = ["--env", env, "--sweep", sweep, "--runs", str(folder.parent),
                              "--out", str(target.parent.parent), "--algos", *algos]
                 steps.append(Step(f"{env} seed {seed}: {sweep} sweep", lambda a=arguments: eval_cli.main(a),
-                                  lambda target=target: target.exists(), "sweep"))
+                                  lambda target=target: _has_algos(target, algos), "sweep"))
     return steps
+
+
+def _has_algos(saved: Path, algos) -> bool:
+    """A saved sweep that covers every algorithm asked for (a narrower one is run again)."""
+    if not saved.exists():
+        return False
+    try:
+        return set(algos) <= set(json.loads(saved.read_text()).get("algos", {}))
+    except (ValueError, AttributeError):
+        return False
 
 
 def merge_seeds(results: list[dict]) -> dict:

@@ -19,6 +19,14 @@ def test_the_plan_lists_every_step_once_and_marks_finished_ones(tiny_nav1_run, t
     # per seed: nav1 = pipeline + 6 baselines + 2 sweeps; maze = pipeline + 6 baselines + 1 sweep
     assert len(steps) == 2 * (9 + 8) and len({s.name for s in steps}) == len(steps)
     assert [s.done() for s in steps[:2]] == [True, False]  # seed 0's nav1 pipeline is there, its RP is not
+    # a saved sweep counts as done only when it covers every algorithm asked for
+    saved = reproduce.sweep_file(runs, 0, "nav1", "perturbation")
+    saved.parent.mkdir(parents=True)
+    saved.write_text(json.dumps({"algos": {"tasrl": {}, "sac": {}}}))
+    sweep = next(s for s in steps if s.name == "nav1 seed 0: perturbation sweep")
+    assert not sweep.done()
+    assert next(s for s in reproduce.plan(["nav1"], 1, ["tasrl", "sac"], runs) if s.name == sweep.name).done()
+    saved.unlink()
     assert reproduce.main(["--envs", "nav1", "--seeds", "1", "--algos", "tasrl", "sac", "--runs", str(runs),
                            "--out", str(tmp_path / "paper"), "--dry-run"]) == 0
     out = capsys.readouterr().out
