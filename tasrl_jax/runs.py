@@ -86,6 +86,15 @@ def load_run_config(run_dir: str | Path) -> tuple[dict, Config]:
         raise ckpt.CheckpointError(f"{Path(run_dir) / ckpt.CONFIG_FILE}: {error}") from None
 
 
+def _restore_seed(path: Path, init_params, num_seeds: int, seed_index: int, step: int | None):
+    """One seed's parameters from a seed-stacked checkpoint; `init_params(key)` gives their shapes only
+    (eval_shape computes nothing), the values come from the checkpoint."""
+    one = jax.eval_shape(init_params, jax.random.PRNGKey(0))
+    stacked = jax.tree.map(lambda x: jax.ShapeDtypeStruct((num_seeds,) + x.shape, x.dtype), one)
+    params = ckpt.restore_checkpoint(path, {"params": stacked}, step=step)["params"]
+    return jax.tree.map(lambda x: jnp.asarray(x[seed_index]), params)
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class Policy:
     """A trained policy and its critic, rebuilt from `path`.
@@ -138,11 +147,7 @@ def _load_sac(path: Path, saved: dict, seed_index: int, step: int | None) -> Pol
         sac_config, env.observation_size, env.action_size, env.action_low, env.action_high,
         observation_scale=getattr(env, "observation_scale", None),
     )
-    # Shapes only (eval_shape runs no computation): the values come from the checkpoint.
-    one = jax.eval_shape(lambda key: SACParams(*networks.init(key)), jax.random.PRNGKey(0))
-    stacked = jax.tree.map(lambda x: jax.ShapeDtypeStruct((config.num_seeds,) + x.shape, x.dtype), one)
-    params = ckpt.restore_checkpoint(path, {"params": stacked}, step=step)["params"]
-    params = jax.tree.map(lambda x: jnp.asarray(x[seed_index]), params)
+    params = _restore_seed(path, lambda key: SACParams(*networks.init(key)), config.num_seeds, seed_index, step)
     meta = ckpt.read_meta(path, step)
     return sac_policy(networks, params, config, sac_config, "sac", saved.get("stage", section), path, seed_index, meta)
 
@@ -246,11 +251,8 @@ def load_baseline(run_dir, seed_index: int = 0, step: int | None = None) -> Load
     if not 0 <= seed_index < config.num_seeds:
         raise IndexError(f"seed_index {seed_index} out of range: {run_dir} holds {config.num_seeds} seed(s)")
     trainer = make_baseline_trainer(config, algo)
-    # Shapes only (eval_shape computes nothing); the values come from the checkpoint.
-    one = jax.eval_shape(lambda key: params_of_state(trainer.init_training_state(key)), jax.random.PRNGKey(0))
-    stacked = jax.tree.map(lambda x: jax.ShapeDtypeStruct((config.num_seeds,) + x.shape, x.dtype), one)
-    params = ckpt.restore_checkpoint(run_dir, {"params": stacked}, step=step)["params"]
-    params = jax.tree.map(lambda x: jnp.asarray(x[seed_index]), params)
+    params = _restore_seed(run_dir, lambda key: params_of_state(trainer.init_training_state(key)), config.num_seeds,
+                           seed_index, step)
     return LoadedBaseline(trainer, params, ckpt.read_meta(run_dir, step), algo, config)
 
 
@@ -269,10 +271,8 @@ def _load_onpolicy(path: Path, saved: dict, seed_index: int, step: int | None) -
     if not 0 <= seed_index < config.num_seeds:
         raise IndexError(f"seed_index {seed_index} out of range: {path} holds {config.num_seeds} seed(s)")
     trainer = make_onpolicy_trainer(getattr(config, algo), envs_mjx.make(config.env))
-    one = jax.eval_shape(lambda key: trainer.policy_params(trainer.init(key)), jax.random.PRNGKey(0))
-    stacked = jax.tree.map(lambda x: jax.ShapeDtypeStruct((config.num_seeds,) + x.shape, x.dtype), one)
-    params = ckpt.restore_checkpoint(path, {"params": stacked}, step=step)["params"]
-    params = jax.tree.map(lambda x: jnp.asarray(x[seed_index]), params)
+    params = _restore_seed(path, lambda key: trainer.policy_params(trainer.init(key)), config.num_seeds, seed_index,
+                           step)
     meta = ckpt.read_meta(path, step)
     networks = trainer.networks
     return Policy(apply_fn=onpolicy_inference_fn(networks), critic_fn=None, params=params,
