@@ -41,13 +41,20 @@ def main(argv=None) -> int:
             return 1
         rows.append({"step": step.name, "kind": step.kind, "seconds": time.perf_counter() - began})
         print(f"{rows[-1]['seconds']:8.1f} s  {step.name}", flush=True)
+        write(args, rows, None)  # after every step, so a run cut short still leaves its timings
     reproduce.render(args.envs, args.seeds, root / "runs", root / "paper")
     total = time.perf_counter() - start
+    result = write(args, rows, total)
+    print(f"total {total:.1f} s on {result['device']} -> {args.out}")
+    return 0
+
+
+def write(args, rows: list[dict], total: float | None) -> dict:
+    """The timings so far as JSON; `total_s` is null until every step and the tables are done."""
     result = {"device": str(jax.devices()[0].device_kind), "envs": args.envs, "seeds": args.seeds,
               "algos": args.algos, "total_s": total, "steps": rows}
     Path(args.out).write_text(json.dumps(result, indent=1) + "\n")
-    print(f"total {total:.1f} s on {result['device']} -> {args.out}")
-    return 0
+    return result
 
 
 if __name__ == "__main__":
