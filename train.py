@@ -2,6 +2,7 @@
 """Train a TAS-RL learner: a thin command line (arguments -> config -> library call).
 
     python train.py --env nav1                            # the whole pipeline -> runs/nav1/
+    python train.py --env nav1 --seeds 3                  # seeds 0-2 of every stage, each stage one program
     python train.py --env nav2 --stage adversary --seeds 4 --set adversary.num_iterations=800
     python train.py --env maze --stage task --out runs/maze_try --resume
     python train.py --env nav1 --algo lr                  # a baseline -> runs/nav1/lr/
@@ -60,41 +61,41 @@ from tasrl_jax.tasrl.train import run_safety
 from tasrl_jax.tasrl.trainer import make_safety_trainer
 
 
-def _sac_config(config: Config, stage: str) -> Config:
-    """The config a SAC stage trains with: its `candidates` seeds when that is more than num_seeds
-    (train several, keep the best; config.py)."""
-    candidates = getattr(config, stage).candidates
-    return dataclasses.replace(config, num_seeds=candidates) if candidates > config.num_seeds else config
-
-
 def _sac_stage(stage: str):
+    """A SAC stage: each seed trained as the section's `candidates`, the best of them kept (config.py)."""
     def run(config: Config, layout: RunLayout, resume: bool, mesh=None, force_config: bool = False):
-        return run_sac(_sac_config(config, stage), stage, layout.stage(stage), resume=resume, mesh=mesh,
-                       force_config=force_config)
+        return run_sac(config, stage, layout.stage(stage), resume=resume, mesh=mesh, force_config=force_config,
+                       candidates=getattr(config, stage).candidates)
 
     return run
 
 
 def _threshold_stage(config: Config, layout: RunLayout, resume: bool, mesh=None, force_config: bool = False):
-    return threshold.run_threshold(layout.root, config.safety.beta, config.safety.eta, seed=config.seed, mesh=mesh)
+    return threshold.run_threshold(layout.root, config.safety.beta, config.safety.eta, seed=config.seed, mesh=mesh,
+                                   seeds=config.num_seeds)
 
 
 def _safety_stage(config: Config, layout: RunLayout, resume: bool, mesh=None, force_config: bool = False):
-    """π_safe against the trained π_task and π_adv, evaluated (and best-kept) at the run's T_shield:
-    threshold.json's if the threshold stage ran, else safety.eval_threshold."""
-    if layout.threshold_file.exists():
-        t_shield, source = float(read_threshold(layout.root)["threshold"]), str(layout.threshold_file)
-    else:
-        t_shield, source = float(config.safety.eval_threshold), "config safety.eval_threshold"
-    task, adversary = load_policy(layout.task), load_policy(layout.adversary)
-    return run_safety(config, layout.safety, task, adversary, t_shield, source, resume=resume, mesh=mesh,
+    """π_safe of each seed against that seed's trained π_task and π_adv, evaluated (and best-kept) at its
+    T_shield: its threshold.json's if the threshold stage ran, else safety.eval_threshold."""
+    thresholds, sources = [], []
+    for seed in range(config.num_seeds):
+        if layout.for_seed(seed).threshold_file.exists():
+            thresholds.append(float(read_threshold(layout.root, seed)["threshold"]))
+            sources.append(str(layout.for_seed(seed).threshold_file))
+        else:
+            thresholds.append(float(config.safety.eval_threshold))
+            sources.append("config safety.eval_threshold")
+    tasks = [load_policy(layout.task, seed=seed) for seed in range(config.num_seeds)]
+    adversaries = [load_policy(layout.adversary, seed=seed) for seed in range(config.num_seeds)]
+    return run_safety(config, layout.safety, tasks, adversaries, thresholds, sources, resume=resume, mesh=mesh,
                       force_config=force_config)
 
 
 def stage_config(config: Config, stage: str) -> tuple[Config, tuple[str, ...]]:
     """(the config a stage trains with, as its config.json records it; the sections it depends on)."""
     if stage in ("task", "adversary"):
-        return dataclasses.replace(_sac_config(config, stage), num_envs=config.envs_of(stage)), (stage,)
+        return dataclasses.replace(config, num_envs=config.envs_of(stage)), (stage,)
     if stage in BASELINE_ALGORITHMS:
         return dataclasses.replace(config, num_envs=config.envs_of("task")), ("task", "baselines")
     return config, (stage,)
@@ -120,15 +121,15 @@ def check_reuse(config: Config, layout: RunLayout, stage: str, force_config: boo
 
 def _ahead_plan(config: Config, layout: RunLayout):
     """What the pipeline still has to compile, by stage (tasrl_jax.ahead builders, abstract inputs)."""
-    task, task_params = sac_builders(_sac_config(config, "task"), "task")
-    adversary, adversary_params = sac_builders(_sac_config(config, "adversary"), "adversary")
+    task, task_params = sac_builders(config, "task", config.task.candidates)
+    adversary, adversary_params = sac_builders(config, "adversary", config.adversary.candidates)
     trainer = make_safety_trainer(config)
     safe_params = jax.eval_shape(trainer.networks.init, jax.random.PRNGKey(0)).policy
-    later = threshold.ahead_builders(trainer, task_params, adversary_params, safe_params)
+    later = threshold.ahead_builders(trainer, task_params, adversary_params, safe_params, config.num_seeds)
     plan = {"task": task, "adversary": adversary, "threshold": later["threshold"],
             "safety": safety_builders(config, task_params, adversary_params),
             "sensitivity": later["sensitivity"],
-            "summary": summary.ahead_builders(trainer, task_params, adversary_params, safe_params)}
+            "summary": summary.ahead_builders(trainer, task_params, adversary_params, safe_params, config.num_seeds)}
     done = {stage for stage in PIPELINE if layout.finished(stage)}
     if layout.sensitivity_file.exists():
         done.add("sensitivity")
@@ -159,10 +160,11 @@ def _all_stages(config: Config, layout: RunLayout, resume: bool, mesh=None, forc
             distributed.barrier(f"train.py {stage} done")  # the next stage reads what process 0 wrote
         if not layout.sensitivity_file.exists():
             wait("sensitivity")
-            threshold.run_sensitivity(layout.root, seed=config.seed, mesh=mesh)
+            threshold.run_sensitivity(layout.root, seed=config.seed, mesh=mesh, seeds=config.num_seeds)
             distributed.barrier("train.py sensitivity done")
         wait("summary")
-        closing = summary.pipeline_summary(layout.root, seed=config.seed, wall_time_s=time.perf_counter() - start)
+        closing = summary.pipeline_summary(layout.root, seed=config.seed, wall_time_s=time.perf_counter() - start,
+                                           seeds=config.num_seeds)
     finally:
         pending.close()
     if distributed.is_primary():
@@ -237,7 +239,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--out", default=None, help="run folder (default runs/<env>/); stages write to OUT/<stage>/")
     parser.add_argument("--num-envs", type=int, default=None, help="parallel envs per seed (config num_envs)")
-    parser.add_argument("--seeds", type=int, default=None, help="seeds trained at once as a vmap (config num_seeds)")
+    parser.add_argument("--seeds", type=int, default=None,
+                        help="N seeds in every stage, one program each (config num_seeds): seed i is the run of "
+                             "--seed + i alone; seed i > 0 writes threshold_s<i>.json and summary_s<i>.json")
     parser.add_argument("--seed", type=int, default=None, help="root RNG seed (config seed)")
     compilation_cache.add_argument(parser)
     parser.add_argument(

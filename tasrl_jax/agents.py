@@ -46,9 +46,9 @@ class Agent:
 
 
 def _load_sac_agent(env_dir: Path, seed_index: int | None = None) -> Agent:
-    """Plain π_task (deterministic), the paper's "SAC" row. seed_index None: the task stage's selected
-    seed (its eval.json "selected_seed" when it trained candidates; see load_policy)."""
-    task = load_policy(RunLayout(env_dir).task, seed_index=seed_index)
+    """Plain π_task (deterministic), the paper's "SAC" row, of the run's seed `seed_index` (None: 0): the
+    candidate the task stage selected for it (eval.json "selected_seeds"; see load_policy)."""
+    task = load_policy(RunLayout(env_dir).task, seed=seed_index or 0)
     networks = task.networks
     return Agent(
         name="sac",
@@ -56,13 +56,13 @@ def _load_sac_agent(env_dir: Path, seed_index: int | None = None) -> Agent:
         correct=None,
         params={"task": task.params},
         env_name=task.env_name,
-        info={"task": str(task.path), "task_seed": task.seed_index},
+        info={"task": str(task.path), "task_seed": task.seed_index, "seed_index": seed_index or 0},
     )
 
 
 def _load_tasrl_agent(env_dir: Path, seed_index: int | None = None, threshold: float | None = None,
                       safe_action: str | None = None) -> Agent:
-    """π_task (deterministic, the selected seed when seed_index is None) wrapped in the TAS-RL shield.
+    """π_task (deterministic) of the run's seed `seed_index` (None: 0) wrapped in that seed's TAS-RL shield.
 
     safe_action: "sample" (Algorithm 2: π_safe samples its action) or "mean" (π_safe's mean action; on
     the maze its learned std stays near the initial 0.1, the whole action box, so a sample can crash
@@ -71,11 +71,12 @@ def _load_tasrl_agent(env_dir: Path, seed_index: int | None = None, threshold: f
         check_safe_action(safe_action)
 
     layout = RunLayout(env_dir)
-    task = load_policy(layout.task, seed_index=seed_index)
+    seed = seed_index or 0
+    task = load_policy(layout.task, seed=seed)
     for needed in (layout.adversary, layout.safety):
         if not needed.is_dir():
             raise FileNotFoundError(f"tasrl needs {needed}: run `python train.py --env {task.env_name}`")
-    shield = load_shield(env_dir, threshold=threshold)
+    shield = load_shield(env_dir, threshold=threshold, seed_index=seed)
     safe_action = shield.safe_action if safe_action is None else safe_action
     sample = safe_action == "sample"
     task_networks = task.networks
@@ -89,7 +90,8 @@ def _load_tasrl_agent(env_dir: Path, seed_index: int | None = None, threshold: f
         correct=correct,
         params={"task": task.params, "shield": shield.params, "threshold": jnp.float32(shield.threshold)},
         env_name=task.env_name,
-        info={"task": str(task.path), "task_seed": task.seed_index, "threshold": shield.threshold,
+        info={"task": str(task.path), "task_seed": task.seed_index, "seed_index": seed,
+              "threshold": shield.threshold,
               "threshold_source": shield.threshold_source, "safe_action": safe_action},
     )
 
@@ -151,16 +153,13 @@ def available_agents(env_dir) -> tuple[str, ...]:
 
 def trained_seeds(env_dir, name: str) -> tuple[int | None, ...]:
     """The training seeds of `name`'s run under `env_dir` that a sweep can evaluate one by one: every
-    seed of a SAC or baseline run folder (the num_seeds its config.json records). TAS-RL is one
-    pipeline per folder (π_task's selected seed, one safety policy): (None,)."""
-    if name == "tasrl":
-        return (None,)
-    folder = RunLayout(env_dir).stage(AGENT_RUN_DIRS[name][0])
+    seed its run folder holds (the num_seeds its config.json records; TAS-RL's: the safety stage's)."""
+    folder = RunLayout(env_dir).stage(AGENT_RUN_DIRS[name][-1])
     return tuple(range(int(ckpt.load_config_dict(folder)["config"].get("num_seeds", 1))))
 
 
 def agent_seed(agent: Agent) -> int | None:
-    """The training seed an agent was loaded from (its π_task's seed for SAC and TAS-RL)."""
+    """The run's training seed an agent was loaded from."""
     return agent.info.get("seed_index", agent.info.get("task_seed"))
 
 

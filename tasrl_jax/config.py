@@ -61,8 +61,8 @@ class SACConfig:
         critics): it keeps Q from extrapolating far beyond its targets at actions and states the
         buffer rarely holds (the maze's goal, one step from a wall whose crashes are valued -penalty).
     lr: Adam step size of policy and critics; alpha_lr: of the log temperature.
-    candidates: seeds of this stage trained together (one vmap) when the run asks for fewer; the stage's
-        policy is then the best of them by its own objective (eval.json "selected_seed": highest
+    candidates: policies of this stage trained per seed (one vmap over seeds x candidates); each seed's
+        policy is the best of its candidates by its own objective (eval.json "selected_seeds": highest
         deterministic success for the task, violation rate for the adversary). SAC on a sparse cost
         collapses on some seeds (docs/results.md), so the adversary trains a few and keeps the best.
     exploring_starts: share of training episodes (not evaluation ones) that start uniformly over the
@@ -325,7 +325,8 @@ class Config:
     """Everything one env's runs need: shared keys plus one section per learner.
 
     env: the envs_mjx name; num_envs: parallel envs per seed; seed: the root RNG seed; num_seeds: seeds
-    trained at once as a vmap (each its own key from jax.random.split of the root key).
+    trained at once as a vmap in every stage, seed i being the run of root seed + i alone
+    (tasrl_jax.driver.seed_roots).
     """
 
     env: str = "nav1"

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from tasrl_jax import checkpoint as ckpt
@@ -74,12 +75,27 @@ def stop_requests():
             signal.signal(number, handler)
 
 
-def seed_keys(config: Any) -> tuple[jax.Array, jax.Array]:
-    """(train keys (num_seeds, 2), eval root key): each seed its own key split from config.seed.
+def seed_roots(config: Any) -> tuple[jax.Array, jax.Array]:
+    """(train roots (num_seeds, 2), eval roots (num_seeds, 2)). Seed i of a run of num_seeds seeds is
+    the run of seed config.seed + i alone, in every stage: its keys are split from PRNGKey(seed + i)
+    exactly as that run splits them, so `--seeds N` vmaps N one-seed runs into one program.
     (The driver reads a tasrl_jax.config.Config by its fields only, so the schema can name learners
     whose stages use this driver.)"""
-    train_root, eval_root = jax.random.split(jax.random.PRNGKey(config.seed))
-    return jax.random.split(train_root, config.num_seeds), eval_root
+    roots = jnp.stack([jax.random.split(jax.random.PRNGKey(config.seed + i)) for i in range(config.num_seeds)])
+    return roots[:, 0], roots[:, 1]
+
+
+def seed_keys(config: Any, candidates: int = 1) -> tuple[jax.Array, jax.Array]:
+    """(train keys (num_seeds * candidates, 2), eval roots (num_seeds, 2)): each seed's train root split
+    into its `candidates` (SACConfig.candidates; seed i's are rows i*candidates ... (i+1)*candidates-1)."""
+    train, evaluation = seed_roots(config)
+    return jax.vmap(lambda key: jax.random.split(key, candidates))(train).reshape(-1, 2), evaluation
+
+
+def eval_keys(eval_roots: jax.Array, iteration: int, candidates: int = 1) -> jax.Array:
+    """The evaluation keys (num_seeds * candidates, 2) at `iteration`, in seed_keys' order."""
+    split = lambda key: jax.random.split(jax.random.fold_in(key, iteration), candidates)  # noqa: E731
+    return jnp.concatenate([split(key) for key in eval_roots])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -325,13 +341,25 @@ class StageLoop:
     def evaluate(self, runner: Any, iteration: int) -> dict:
         raise NotImplementedError
 
-    def rank(self, evaluation: dict) -> tuple | None:
-        """Lower is better; None (the default): the stage keeps no best model."""
-        return None
+    keeps_best = False  # a stage that keeps its best evaluated model sets this and defines `rank`
+
+    def rank(self, evaluation: dict) -> tuple:
+        """Lower is better (of one evaluation)."""
+        raise NotImplementedError
 
     def params(self, runner: Any) -> Any:
         """What best-keeping keeps of a runner."""
         raise NotImplementedError
+
+    def keep_best(self, runner: Any, evaluation: Any, iteration: int, best: Any,
+                  best_evaluation: Any) -> tuple[Any, Any]:
+        """(best, best_evaluation) after an evaluation: by default the whole runner's `params` when
+        `rank` says the evaluation is at least as good as the best so far (a stage whose seeds keep
+        their own best models overrides this)."""
+        if best_evaluation is None or self.rank(evaluation) <= self.rank(best_evaluation):
+            # A host copy: the runner's buffers are donated to the next chunk and freed.
+            return distributed.fetch(self.params(runner)), dict(evaluation, iteration=iteration)
+        return best, best_evaluation
 
     def rows(self, metrics: dict, iteration: int, runner: Any, seconds: float, n: int,
              evaluation: dict | None) -> list[dict]:
@@ -408,11 +436,8 @@ class StageLoop:
                 raise NonFiniteError(f"[{self.label}] {problem}; training stopped, {kept} in {run_dir}")
             iteration += n
             evaluation = self.evaluate(runner, iteration) if self.cadence.due_eval(iteration) else None
-            if evaluation is not None and self.rank(evaluation) is not None:
-                if best_evaluation is None or self.rank(evaluation) <= self.rank(best_evaluation):
-                    # A host copy: the runner's buffers are donated to the next chunk and freed.
-                    best = distributed.fetch(self.params(runner))
-                    best_evaluation = dict(evaluation, iteration=iteration)
+            if evaluation is not None and self.keeps_best:
+                best, best_evaluation = self.keep_best(runner, evaluation, iteration, best, best_evaluation)
             rows = self.rows(metrics, iteration, runner, seconds, n, evaluation)
             writer.write(rows)
             clock.tick(iteration)

@@ -49,7 +49,7 @@ PAPER_TABLES = {
     },
 }
 CSV_FIELDS = ("env", "algo", "place", "perturbation", "rate", "factor", "threshold", "episodes", "violations",
-              "success", "return", "shield_rate", "length", "seed", "train_seed")
+              "success", "return", "shield_rate", "length", "seed", "train_seed", "adversary_seed")
 
 
 def paper_violations(env: str, algo: str, mode: str, rate: float):

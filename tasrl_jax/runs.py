@@ -47,31 +47,43 @@ from tasrl_jax.tasrl.trainer import make_safety_trainer
 
 @dataclasses.dataclass(frozen=True)
 class RunLayout:
-    """The paths of one run folder (runs/<env>/ by default)."""
+    """The paths of one run folder (runs/<env>/ by default).
+
+    The stage folders hold every seed of the run (stacked checkpoints); the threshold and summary files
+    are per seed: seed 0's are threshold.json, summary.json, …, seed i's threshold_s<i>.json, … .
+    Seed 0's are written last, so they mark a multi-seed step finished."""
 
     root: Path
+    seed: int = 0
 
-    def __init__(self, root):
+    def __init__(self, root, seed: int = 0):
         object.__setattr__(self, "root", Path(root))
+        object.__setattr__(self, "seed", int(seed))
+
+    def for_seed(self, seed: int) -> "RunLayout":
+        return RunLayout(self.root, seed)
 
     def stage(self, name: str) -> Path:
         """The folder of a training stage ("task", "adversary", "safety") or a baseline ("lr", ...)."""
         return self.root / name
 
+    def _file(self, stem: str, suffix: str) -> Path:
+        return self.root / (f"{stem}{suffix}" if self.seed == 0 else f"{stem}_s{self.seed}{suffix}")
+
     task = property(lambda self: self.stage("task"))
     adversary = property(lambda self: self.stage("adversary"))
     safety = property(lambda self: self.stage("safety"))
-    threshold_file = property(lambda self: self.root / "threshold.json")
-    threshold_values = property(lambda self: self.root / "threshold_values.npz")
-    threshold_hist = property(lambda self: self.root / "threshold_hist.png")
-    sensitivity_file = property(lambda self: self.root / "threshold_sensitivity.json")
-    sensitivity_plot = property(lambda self: self.root / "threshold_sensitivity.png")
-    summary_file = property(lambda self: self.root / "summary.json")
+    threshold_file = property(lambda self: self._file("threshold", ".json"))
+    threshold_values = property(lambda self: self._file("threshold_values", ".npz"))
+    threshold_hist = property(lambda self: self._file("threshold_hist", ".png"))
+    sensitivity_file = property(lambda self: self._file("threshold_sensitivity", ".json"))
+    sensitivity_plot = property(lambda self: self._file("threshold_sensitivity", ".png"))
+    summary_file = property(lambda self: self._file("summary", ".json"))
 
     def finished(self, stage: str) -> bool:
-        """A stage whose run completed (it writes eval.json last; the threshold stage threshold.json)."""
+        """A stage whose run completed (it writes eval.json last; the threshold stage seed 0's threshold.json)."""
         if stage == "threshold":
-            return self.threshold_file.exists()
+            return self.for_seed(0).threshold_file.exists()
         return (self.stage(stage) / EVAL_FILE).exists()
 
 
@@ -86,12 +98,12 @@ def load_run_config(run_dir: str | Path) -> tuple[dict, Config]:
         raise ckpt.CheckpointError(f"{Path(run_dir) / ckpt.CONFIG_FILE}: {error}") from None
 
 
-def _restore_seed(path: Path, init_params, num_seeds: int, seed_index: int, step: int | None):
-    """One seed's parameters from a seed-stacked checkpoint; `init_params(key)` gives their shapes only
-    (eval_shape computes nothing), the values come from the checkpoint."""
+def _restore_seed(path: Path, init_params, num_seeds: int, seed_index: int, step: int | None, item: str = "params"):
+    """One seed's parameters from a seed-stacked checkpoint item; `init_params(key)` gives their shapes
+    only (eval_shape computes nothing), the values come from the checkpoint."""
     one = jax.eval_shape(init_params, jax.random.PRNGKey(0))
     stacked = jax.tree.map(lambda x: jax.ShapeDtypeStruct((num_seeds,) + x.shape, x.dtype), one)
-    params = ckpt.restore_checkpoint(path, {"params": stacked}, step=step)["params"]
+    params = ckpt.restore_checkpoint(path, {item: stacked}, step=step)[item]
     return jax.tree.map(lambda x: jnp.asarray(x[seed_index]), params)
 
 
@@ -139,15 +151,16 @@ def _load_sac(path: Path, saved: dict, seed_index: int, step: int | None) -> Pol
     section = saved.get("section")
     if section not in ("task", "adversary"):
         raise ckpt.CheckpointError(f"{path / ckpt.CONFIG_FILE}: unknown SAC section {section!r}")
-    if not 0 <= seed_index < config.num_seeds:
-        raise IndexError(f"seed_index {seed_index} out of range: {path} holds {config.num_seeds} seed(s)")
-    env = envs_mjx.make(config.env)
     sac_config = getattr(config, section)
+    trained = config.num_seeds * sac_config.candidates  # each seed's candidates (sac.train.SACStage)
+    if not 0 <= seed_index < trained:
+        raise IndexError(f"seed_index {seed_index} out of range: {path} holds {trained} seed(s)")
+    env = envs_mjx.make(config.env)
     networks = make_sac_networks(
         sac_config, env.observation_size, env.action_size, env.action_low, env.action_high,
         observation_scale=getattr(env, "observation_scale", None),
     )
-    params = _restore_seed(path, lambda key: SACParams(*networks.init(key)), config.num_seeds, seed_index, step)
+    params = _restore_seed(path, lambda key: SACParams(*networks.init(key)), trained, seed_index, step)
     meta = ckpt.read_meta(path, step)
     return sac_policy(networks, params, config, sac_config, "sac", saved.get("stage", section), path, seed_index, meta)
 
@@ -175,13 +188,14 @@ def sac_policy(networks, params, config, section_config, learner: str, stage: st
 
 
 def load_policy(stage_dir: str | Path, seed_index: int | None = None, step: int | None = None,
-                env: str | None = None, allow_unfinished: bool = False) -> Policy:
+                env: str | None = None, allow_unfinished: bool = False, seed: int = 0) -> Policy:
     """The policy trained into `stage_dir` (e.g. runs/nav1/task), from its latest checkpoint or `step`.
 
-    seed_index None: the seed the stage selected (eval.json "selected_seed", see SACConfig.candidates),
-    else 0. env: the env the caller runs it on; a folder trained on another is an error. A stage that
-    has not finished (no eval.json: stopped before its last iteration) loads with a warning unless
-    allow_unfinished.
+    seed_index: the policy's index in the stage's stack of trained policies; None: the one the stage
+    selected for the run's seed `seed` (0 … num_seeds-1; eval.json "selected_seeds", see
+    SACConfig.candidates: a stage without candidates stacks one policy per seed). env: the env the
+    caller runs it on; a folder trained on another is an error. A stage that has not finished (no
+    eval.json: stopped before its last iteration) loads with a warning unless allow_unfinished.
 
     Raises FileNotFoundError for a missing folder and CheckpointError for a folder without a usable
     config.json or checkpoint; both name the path.
@@ -199,7 +213,7 @@ def load_policy(stage_dir: str | Path, seed_index: int | None = None, step: int 
         )
     check_env(path, saved, env)
     if seed_index is None:
-        seed_index = _selected_seed(path)
+        seed_index = _selected_seed(path, saved, seed)
     policy = POLICY_LOADERS[learner](path, saved, seed_index, step)
     if not allow_unfinished:
         warn_unfinished(path, policy.iteration, policy.section_config.num_iterations)
@@ -220,14 +234,20 @@ def warn_unfinished(path: Path, iteration: int, num_iterations: int) -> None:
                       "allow_unfinished=True", stacklevel=3)
 
 
-def _selected_seed(path: Path) -> int:
+def _selected_seed(path: Path, saved: dict, seed: int) -> int:
+    """The stack index of the policy the stage selected for the run's seed `seed`."""
+    num_seeds = int(saved.get("config", {}).get("num_seeds", 1))
+    if not 0 <= seed < num_seeds:
+        raise IndexError(f"seed {seed} out of range: {path} holds {num_seeds} seed(s)")
     evaluation = path / EVAL_FILE
     if not evaluation.exists():
-        return 0
+        candidates = int(saved.get("config", {}).get(saved.get("section") or "", {}).get("candidates", 1))
+        return seed * candidates if saved.get("learner") == "sac" else seed
     try:
-        return int(json.loads(evaluation.read_text()).get("selected_seed", 0))
-    except (ValueError, TypeError) as error:
-        raise ckpt.CheckpointError(f"{evaluation} is not valid JSON ({error})") from error
+        data = json.loads(evaluation.read_text())
+        return int(data["selected_seeds"][seed]) if "selected_seeds" in data else int(data.get("selected_seed", seed))
+    except (ValueError, TypeError, IndexError) as error:
+        raise ckpt.CheckpointError(f"{evaluation} is not valid JSON or lacks seed {seed} ({error})") from error
 
 
 class LoadedBaseline(NamedTuple):
@@ -310,13 +330,11 @@ class SafetyPolicy:
 
 def load_safety(path, seed_index: int = 0, which: str = "best", env: str | None = None,
                 allow_unfinished: bool = False) -> SafetyPolicy:
-    """Rebuild π_safe from a safety/ folder (`which`: "best" evaluated model or the last "params");
-    env and allow_unfinished as for load_policy. The safety stage trains one seed: seed_index 0."""
+    """Rebuild the π_safe of the run's seed `seed_index` from a safety/ folder (`which`: its "best"
+    evaluated model or the last "params"); env and allow_unfinished as for load_policy."""
     path = Path(path)
     if which not in ("best", "params"):
         raise ValueError(f"which must be 'best' or 'params', got {which!r}")
-    if seed_index != 0:
-        raise IndexError(f"seed_index {seed_index} out of range: {path} holds one safety policy (seed 0)")
     if not (path / ckpt.CONFIG_FILE).exists():
         raise FileNotFoundError(f"no trained safety policy at {path} (missing {ckpt.CONFIG_FILE})")
     saved = ckpt.load_config_dict(path)
@@ -324,19 +342,22 @@ def load_safety(path, seed_index: int = 0, which: str = "best", env: str | None 
         raise ckpt.CheckpointError(f"{path} holds a {saved.get('learner')!r} run, not a TAS-RL safety policy")
     check_env(path, saved, env)
     config = config_from_json_dict(saved["config"])
+    if not 0 <= seed_index < config.num_seeds:
+        raise IndexError(f"seed_index {seed_index} out of range: {path} holds {config.num_seeds} safety "
+                         "policies (one per seed)")
     trainer = make_safety_trainer(config)
-    abstract = jax.eval_shape(trainer.networks.init, jax.random.PRNGKey(0))
-    params = ckpt.restore_checkpoint(path, {which: abstract})[which]
+    params = _restore_seed(path, trainer.networks.init, config.num_seeds, seed_index, None, item=which)
     meta = ckpt.read_meta(path)
     if not allow_unfinished:
         warn_unfinished(path, int(meta["iteration"]), config.safety.num_iterations)
+    kept = meta.get("best_evaluation") or [{}] * config.num_seeds
     return SafetyPolicy(networks=trainer.networks, params=params, config=config, path=path,
-                        iteration=int(meta["iteration"]), evaluation=meta.get("best_evaluation") or {})
+                        iteration=int(meta["iteration"]), evaluation=kept[seed_index])
 
 
-def read_threshold(run_dir) -> dict:
-    """The threshold.json of a run folder (written by the threshold tool)."""
-    path = RunLayout(run_dir).threshold_file
+def read_threshold(run_dir, seed: int = 0) -> dict:
+    """The threshold.json of the run's seed `seed` in a run folder (written by the threshold tool)."""
+    path = RunLayout(run_dir, seed).threshold_file
     if not path.exists():
         raise FileNotFoundError(
             f"no {path.name} in {run_dir}: run `python train.py --stage threshold` (or pass threshold=)"
@@ -350,17 +371,18 @@ def read_threshold(run_dir) -> dict:
 
 
 def load_shield(run_dir, threshold: float | None = None, seed_index: int = 0, env: str | None = None) -> Shield:
-    """Rebuild the shield of a run folder holding adversary/ and safety/ (and threshold.json unless
-    `threshold` is given, which overrides it). env: the env the caller shields on; a run of another is
-    an error."""
+    """Rebuild the shield of the run's seed `seed_index` from a run folder holding adversary/ and safety/
+    (and that seed's threshold.json unless `threshold` is given, which overrides it). env: the env the
+    caller shields on; a run of another is an error."""
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise FileNotFoundError(f"run folder not found: {run_dir}")
     layout = RunLayout(run_dir)
-    adversary = load_policy(layout.adversary, env=env)
+    adversary = load_policy(layout.adversary, env=env, seed=seed_index)
     safety = load_safety(layout.safety, seed_index=seed_index, env=env)
     if threshold is None:
-        threshold, source = float(read_threshold(run_dir)["threshold"]), str(layout.threshold_file)
+        threshold = float(read_threshold(run_dir, seed_index)["threshold"])
+        source = str(layout.for_seed(seed_index).threshold_file)
     else:
         threshold, source = check_threshold(threshold), "override"
     adversary_networks = adversary.networks

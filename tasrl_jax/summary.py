@@ -16,58 +16,75 @@ from tasrl_jax.checkpoint import write_json_atomic
 from tasrl_jax.evaluate import run_episodes
 from tasrl_jax.runs import RunLayout, load_policy, load_safety, read_threshold
 from tasrl_jax.shield import safe_act_fn
-from tasrl_jax.threshold import sensitivity, shielded_grid_program
+from tasrl_jax.threshold import collection_keys, run_seeds, sensitivity, shielded_grid_program, stack_params
 from tasrl_jax.threshold_rule import shield_blocks
 
 EPISODES = 100  # per row; the default of pipeline_summary and of ahead_builders, which compiles its shapes
 
 
 def safe_alone_program(env, params, safety_networks, safe_action: str, episodes: int):
-    """The jitted (safe_policy_params, key) -> violation (episodes,) of π_safe acting alone."""
+    """The jitted, seed-vmapped (safe_policy_params, keys) -> violation (seeds, episodes) of π_safe acting
+    alone."""
 
     def run(safe_params, key):
         act = safe_act_fn(safety_networks, safe_params, safe_action)
         return run_episodes(env, act, key, episodes, params).violation
 
-    return jax.jit(run)
+    return jax.jit(jax.vmap(run))
 
 
-def shield_study(run_dir, seed: int = 0, episodes: int = EPISODES, rates=(0.0, 1.0)) -> dict:
-    """Violations / success / return with and without the shield at each AAA rate: one call of the
-    threshold sweep's program at T_shield and at T = inf (the shield never switches), so both play
-    the same episodes."""
+def shield_study(run_dir, seed: int = 0, episodes: int = EPISODES, rates=(0.0, 1.0), seeds: int | None = None
+                 ) -> list[dict]:
+    """For each of the run's seeds (seed i with root seed `seed` + i; all that adversary/ holds unless
+    `seeds`): violations / success / return with and without the shield at each AAA rate, from one call
+    of the threshold sweep's program at T_shield and at T = inf (the shield never switches), so both
+    play the same episodes; every seed in one program."""
     layout = RunLayout(run_dir)
-    threshold = float(read_threshold(run_dir)["threshold"])
-    task, adversary = load_policy(layout.task), load_policy(layout.adversary)
-    safety = load_safety(layout.safety)
-    safe_action = safety.config.safety.safe_action
-    env = envs_mjx.make(task.env_name)
+    seeds = run_seeds(layout, seeds)
+    thresholds = [float(read_threshold(run_dir, i)["threshold"]) for i in range(seeds)]
+    tasks = [load_policy(layout.task, seed=i) for i in range(seeds)]
+    adversaries = [load_policy(layout.adversary, seed=i) for i in range(seeds)]
+    safeties = [load_safety(layout.safety, i) for i in range(seeds)]
+    safe_action = safeties[0].config.safety.safe_action
+    env = envs_mjx.make(tasks[0].env_name)
     params = env.default_params()
-    key = jax.random.PRNGKey(seed)
-    study = sensitivity(env, params, task, adversary, safety, key, [threshold, np.inf], episodes, rates=rates)
-    rows = []
-    for column, shielded in ((0, True), (1, False)):
-        for i, rate in enumerate(rates):
-            rows.append({"shield": shielded, "aaa_rate": float(rate), "violations": int(study["violations"][i][column]),
-                         "success": float(study["success"][i][column]), "return": float(study["return"][i][column]),
-                         "episodes": episodes})
-    alone = safe_alone_program(env, params, safety.networks, safe_action, episodes)(
-        safety.params.policy, jax.random.fold_in(key, 1))
-    return {"env": env.name, "threshold": threshold, "threshold_source": str(layout.threshold_file),
-            "seed": seed, "safe_action": safe_action, "rows": rows,
-            "safety_ratio": float(1.0 - np.mean(jax.device_get(alone)))}
+    keys = collection_keys(seed, seeds)
+    studies = sensitivity(env, params, tasks, adversaries, safeties, keys, [[t, np.inf] for t in thresholds],
+                          episodes, rates=rates)
+    alone = safe_alone_program(env, params, safeties[0].networks, safe_action, episodes)(
+        stack_params([s.params.policy for s in safeties]), jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys))
+    alone = np.asarray(jax.device_get(alone))
+    results = []
+    for i, study in enumerate(studies):
+        rows = []
+        for column, shielded in ((0, True), (1, False)):
+            for r, rate in enumerate(rates):
+                rows.append({"shield": shielded, "aaa_rate": float(rate),
+                             "violations": int(study["violations"][r][column]),
+                             "success": float(study["success"][r][column]),
+                             "return": float(study["return"][r][column]), "episodes": episodes})
+        results.append({"env": env.name, "threshold": thresholds[i],
+                        "threshold_source": str(layout.for_seed(i).threshold_file), "seed": seed + i,
+                        "safe_action": safe_action, "rows": rows, "safety_ratio": float(1.0 - np.mean(alone[i]))})
+    return results
 
 
-def ahead_builders(trainer, task_params, adversary_params, safe_params, episodes: int = EPISODES) -> list:
-    """tasrl_jax.ahead builders of the summary's programs for a SafetyTrainer's env and networks."""
+def ahead_builders(trainer, task_params, adversary_params, safe_params, num_seeds: int = 1,
+                   episodes: int = EPISODES) -> list:
+    """tasrl_jax.ahead builders of the summary's programs for a SafetyTrainer's env and networks and one
+    seed's abstract parameters (the programs run num_seeds seeds at once)."""
     env, params, safe_action = trainer.env, trainer.env_params, trainer.config.safe_action
-    key = ahead.abstract(jax.random.PRNGKey(0))
+    stack = lambda tree: jax.tree.map(  # noqa: E731
+        lambda x: jax.ShapeDtypeStruct((num_seeds,) + x.shape, x.dtype), tree)
+    keys = stack(ahead.abstract(jax.random.PRNGKey(0)))
+    task_params, adversary_params, safe_params = stack(task_params), stack(adversary_params), stack(safe_params)
     grid = shielded_grid_program(env, params, trainer.task_networks, trainer.adversary_networks, trainer.networks,
                                  safe_action, episodes)
     alone = safe_alone_program(env, params, trainer.networks, safe_action, episodes)
-    pair = jax.ShapeDtypeStruct((2,), jnp.float32)
-    return [lambda: grid.lower(pair, pair, task_params, adversary_params, safe_params, key).compile(),
-            lambda: alone.lower(safe_params, key).compile()]
+    pairs = jax.ShapeDtypeStruct((num_seeds, 2), jnp.float32)
+    rates = jax.ShapeDtypeStruct((2,), jnp.float32)
+    return [lambda: grid.lower(pairs, rates, task_params, adversary_params, safe_params, keys).compile(),
+            lambda: alone.lower(safe_params, keys).compile()]
 
 
 def blocking_warning(rows: list[dict]) -> str | None:
@@ -81,20 +98,26 @@ def blocking_warning(rows: list[dict]) -> str | None:
     return None
 
 
-def pipeline_summary(run_dir, seed: int = 0, wall_time_s: float | None = None, episodes: int = EPISODES) -> str:
-    result = shield_study(run_dir, seed, episodes)
-    result["wall_time_s"] = wall_time_s
-    result["warning"] = blocking_warning(result["rows"])
-    write_json_atomic(RunLayout(run_dir).summary_file, result)
-    lines = [f"== {result['env']} summary: T_shield {result['threshold']:.4f}, {episodes} episodes per row, "
-             f"seed {seed}, π_safe's action: {result['safe_action']}"
-             + (f", pipeline wall time {wall_time_s:.0f} s" if wall_time_s else ""),
-             "| policy | AAA rate | violations | success | mean return |", "|---|---|---|---|---|"]
-    for row in result["rows"]:
-        name = "shielded π_task" if row["shield"] else "π_task alone"
-        lines.append(f"| {name} | {row['aaa_rate']:.0%} | {row['violations']} | {row['success']:.2f} | "
-                     f"{row['return']:.1f} |")
-    lines.append(f"π_safe alone: safety ratio {result['safety_ratio']:.2f}")
-    if result["warning"]:
-        lines.append(f"warning: {result['warning']}")
+def pipeline_summary(run_dir, seed: int = 0, wall_time_s: float | None = None, episodes: int = EPISODES,
+                     seeds: int | None = None) -> str:
+    """shield_study of every seed, written to each seed's summary.json (seed 0's last); the table as text."""
+    results = shield_study(run_dir, seed, episodes, seeds=seeds)
+    lines = []
+    for i in reversed(range(len(results))):
+        result = results[i]
+        result["wall_time_s"] = wall_time_s
+        result["warning"] = blocking_warning(result["rows"])
+        write_json_atomic(RunLayout(run_dir, i).summary_file, result)
+    for result in results:
+        lines += [f"== {result['env']} summary: T_shield {result['threshold']:.4f}, {episodes} episodes per row, "
+                  f"seed {result['seed']}, π_safe's action: {result['safe_action']}"
+                  + (f", pipeline wall time {wall_time_s:.0f} s" if wall_time_s else ""),
+                  "| policy | AAA rate | violations | success | mean return |", "|---|---|---|---|---|"]
+        for row in result["rows"]:
+            name = "shielded π_task" if row["shield"] else "π_task alone"
+            lines.append(f"| {name} | {row['aaa_rate']:.0%} | {row['violations']} | {row['success']:.2f} | "
+                         f"{row['return']:.1f} |")
+        lines.append(f"π_safe alone: safety ratio {result['safety_ratio']:.2f}")
+        if result["warning"]:
+            lines.append(f"warning: {result['warning']}")
     return "\n".join(lines)

@@ -35,7 +35,7 @@ import envs_mjx
 from tasrl_jax import distributed
 from tasrl_jax.agents import Agent, agent_seed, available_agents, known_agents, load_agent, trained_seeds
 from tasrl_jax.perturb import AAA, MODES, RANDOM, mode_index, perturb_by_index
-from tasrl_jax.runs import RunLayout, load_policy, read_threshold
+from tasrl_jax.runs import RunLayout, load_policy, load_run_config, read_threshold
 
 PLACES = ("policy", "actuator")
 METRICS = ("violations", "success", "return", "shield_rate", "length")
@@ -288,8 +288,9 @@ def run_sweep(sweep: str, env_name: str, runs_dir, algos: Sequence[str] | None =
     perturbation: modes × rates at the training dynamics; dynamics: × `factors` (Table 5);
     threshold: TAS-RL only, × T_shield values (`thresholds`, or `threshold_points` spanning the
     Q_adv range recorded in threshold.json, plus the chosen value). mesh: split the episodes over
-    several devices (make_study). all_seeds: every training seed of each SAC / baseline run folder
-    (rows carry "train_seed"), not only its selected one. safe_action: TAS-RL's π_safe in the shield,
+    several devices (make_study). all_seeds: every training seed of each run folder (rows carry
+    "train_seed"), not only seed 0; seed i's agent faces seed i's π_adv, or seed 0's where adversary/
+    holds fewer seeds (rows carry "adversary_seed"). safe_action: TAS-RL's π_safe in the shield,
     "sample" (Algorithm 2) or "mean" (recorded under "algos"); None: each run's safety.safe_action.
     """
     if sweep not in SWEEPS:
@@ -320,7 +321,16 @@ def run_sweep(sweep: str, env_name: str, runs_dir, algos: Sequence[str] | None =
     layout = RunLayout(env_dir)
     if not layout.adversary.is_dir():
         raise FileNotFoundError(f"the perturbations need the env's π_adv: no {layout.adversary}")
-    adversary = load_policy(layout.adversary, env=env_name)
+    adversary_seeds = int(load_run_config(layout.adversary)[1].num_seeds)
+    adversaries = {}  # seed i's agents face seed i's π_adv; seed 0's where adversary/ holds fewer seeds
+
+    def adversary_of(train_seed) -> tuple[int, Any]:
+        seed = train_seed if train_seed is not None and train_seed < adversary_seeds else 0
+        if seed not in adversaries:
+            adversaries[seed] = load_policy(layout.adversary, env=env_name, seed=seed)
+        return seed, adversaries[seed]
+
+    adversary = adversary_of(0)[1]
     factors = (1.0,) if sweep != "dynamics" else (DEFAULT_FACTORS if factors is None else factors)
     if sweep == "threshold" and thresholds is None:
         chosen = read_threshold(env_dir)
@@ -334,10 +344,11 @@ def run_sweep(sweep: str, env_name: str, runs_dir, algos: Sequence[str] | None =
             if agent.env_name != env_name:
                 raise ValueError(f"{env_dir}/{name} was trained on {agent.env_name}, not {env_name}")
             agents.setdefault(name, dict(agent.info, train_seeds=[]))["train_seeds"].append(agent_seed(agent))
+            adversary_seed, attacker = adversary_of(agent_seed(agent))
             for place in places:
                 start = time.perf_counter()
-                grid = run_grid(env, agent, adversary, points, place, episodes, seed, mesh=mesh)
-                rows += [dict(row, train_seed=agent_seed(agent)) for row in grid]
+                grid = run_grid(env, agent, attacker, points, place, episodes, seed, mesh=mesh)
+                rows += [dict(row, train_seed=agent_seed(agent), adversary_seed=adversary_seed) for row in grid]
                 log(f"[{env_name}/{sweep}] {name} (training seed {agent_seed(agent)}, {place}): {len(points)} "
                     f"points x {episodes} episodes in {time.perf_counter() - start:.1f} s")
     return {"sweep": sweep, "env": env_name, "seed": seed, "episodes": episodes, "runs": str(env_dir),

@@ -60,14 +60,14 @@ SWEEP_RATES = (0.0, 0.25, 0.5, 0.75, 1.0)  # the AAA rates of Tables 6-8
 
 def collect_program(env, params, task_networks, adversary_networks, episodes: int, beta: float, eta: float,
                     mesh=None):
-    """The jitted (task_params, adversary_params, key) -> (Q_adv, cost, valid) that `collect` runs
-    (parameters are arguments, so one compilation serves every seed and can be made ahead)."""
+    """The jitted, seed-vmapped (task_params, adversary_params, keys) -> (Q_adv, cost, valid), each
+    (seeds, T, episodes), that `collect` runs (parameters are arguments, so the program can be made
+    ahead; every input leads with the seed axis)."""
     total = distributed.padded_size(episodes, mesh)
     mixed = jnp.arange(total) < episodes // 2
     beta = jnp.where(mixed, beta, 0.0)
     eta = jnp.where(mixed, eta, 1.0)
 
-    @jax.jit
     def run(task_params, adversary_params, key):
         def policy(obs, key):
             task_key, adv_key, uniform_key, mix_key = jax.random.split(key, 4)
@@ -87,23 +87,31 @@ def collect_program(env, params, task_networks, adversary_networks, episodes: in
         q = jnp.min(adversary_networks.q_values(adversary_params.critic, tr.obs, tr.action), axis=-1)
         return q[:, :episodes], tr.cost[:, :episodes], tr.valid[:, :episodes]
 
-    return run
+    return jax.jit(jax.vmap(run))
 
 
-def collect(env, params, task, adversary, key, episodes: int, beta: float, eta: float, mesh=None):
-    """Play `episodes` episodes, the first half with the behaviour mixture (β, η), the rest with π_adv;
-    returns (Q_adv (T, N), cost (T, N), valid (T, N)). With a mesh (tasrl_jax.distributed) the episodes
-    are split over its devices, padded to a multiple of the device count (padding dropped)."""
-    run = collect_program(env, params, task.networks, adversary.networks, episodes, beta, eta, mesh)
-    return distributed.fetch(run(*distributed.replicate((task.params, adversary.params, key), mesh)))
+def stack_params(policies) -> object:
+    """The parameters of several seeds' policies (or SafetyPolicies' π_safe) stacked on a leading axis."""
+    return jax.tree.map(lambda *x: jnp.stack(x), *policies)
+
+
+def collect(env, params, tasks, adversaries, keys, episodes: int, beta: float, eta: float, mesh=None):
+    """For each seed (tasks[i], adversaries[i], keys[i]) play `episodes` episodes, the first half with
+    the behaviour mixture (β, η), the rest with π_adv; returns (Q_adv, cost, valid), each (seeds, T,
+    episodes). With a mesh (tasrl_jax.distributed) the episodes are split over its devices, padded to a
+    multiple of the device count (padding dropped)."""
+    run = collect_program(env, params, tasks[0].networks, adversaries[0].networks, episodes, beta, eta, mesh)
+    arguments = (stack_params([t.params for t in tasks]), stack_params([a.params for a in adversaries]), keys)
+    return distributed.fetch(run(*distributed.replicate(arguments, mesh)))
 
 
 def shielded_grid_program(env, params, task_networks, adversary_networks, safety_networks, safe_action: str,
                           episodes: int, mesh=None):
-    """The jitted (thresholds (K,), rates (R,), task_params, adversary_params, safe_policy_params, key) ->
-    (violations, success, mean return), each (R, K): the shielded deterministic π_task at every
-    threshold × AAA rate, one vmapped computation (the episodes of each split over `mesh`, if given).
-    Every point plays the same episodes (one key); T = inf never switches, i.e. π_task unshielded."""
+    """The jitted, seed-vmapped (thresholds (S, K), rates (R,), task_params, adversary_params,
+    safe_policy_params, keys (S, 2)) -> (violations, success, mean return), each (S, R, K): for each of
+    S seeds the shielded deterministic π_task at every threshold × AAA rate, one vmapped computation
+    (the episodes of each split over `mesh`, if given). A seed's points all play the same episodes (its
+    key); T = inf never switches, i.e. π_task unshielded."""
     def stats(threshold, rate, task_params, adversary_params, safe_params, key):
         act = agents_shielded_policy((task_networks, task_params), (adversary_networks, adversary_params),
                                      safety_networks, safe_params, threshold, rate, safe_action=safe_action)
@@ -111,47 +119,72 @@ def shielded_grid_program(env, params, task_networks, adversary_networks, safety
         return jnp.sum(result.violation), jnp.mean(result.success), jnp.mean(result.episode_return)
 
     over_thresholds = jax.vmap(stats, in_axes=(0, None, None, None, None, None))
-    return jax.jit(jax.vmap(over_thresholds, in_axes=(None, 0, None, None, None, None)))
+    over_rates = jax.vmap(over_thresholds, in_axes=(None, 0, None, None, None, None))
+    return jax.jit(jax.vmap(over_rates, in_axes=(0, None, 0, 0, 0, 0)))
 
 
-def sensitivity(env, params, task, adversary, safety, key, thresholds, episodes: int, mesh=None,
-                rates=(0.0, 1.0)) -> dict:
-    """Violations, success and mean return of the shielded deterministic π_task for each threshold,
-    under each AAA rate (default 0 % and 100 %), as lists indexed [rate][threshold]."""
-    safe_action = safety.config.safety.safe_action
-    run = shielded_grid_program(env, params, task.networks, adversary.networks, safety.networks, safe_action,
-                                episodes, mesh)
-    arguments = (jnp.asarray(thresholds, jnp.float32), jnp.asarray(rates, jnp.float32), task.params,
-                 adversary.params, safety.params.policy, key)
+def sensitivity(env, params, tasks, adversaries, safeties, keys, thresholds, episodes: int, mesh=None,
+                rates=(0.0, 1.0)) -> list[dict]:
+    """For each seed (tasks[i], adversaries[i], safeties[i], keys[i], thresholds[i]: its grid) the
+    violations, success and mean return of the shielded deterministic π_task for each threshold under
+    each AAA rate (default 0 % and 100 %), as lists indexed [rate][threshold]; one dict per seed."""
+    safe_action = safeties[0].config.safety.safe_action
+    run = shielded_grid_program(env, params, tasks[0].networks, adversaries[0].networks, safeties[0].networks,
+                                safe_action, episodes, mesh)
+    arguments = (jnp.asarray(thresholds, jnp.float32), jnp.asarray(rates, jnp.float32),
+                 stack_params([t.params for t in tasks]), stack_params([a.params for a in adversaries]),
+                 stack_params([s.params.policy for s in safeties]), keys)
     violations, success, returns = distributed.fetch(run(*distributed.replicate(arguments, mesh)))
-    return {
-        "thresholds": np.asarray(thresholds).tolist(),
+    return [{
+        "thresholds": np.asarray(thresholds[seed]).tolist(),
         "rates": [float(rate) for rate in rates],
-        "violations": np.asarray(violations).tolist(),
-        "success": np.asarray(success).tolist(),
-        "return": np.asarray(returns).tolist(),
+        "violations": np.asarray(violations[seed]).tolist(),
+        "success": np.asarray(success[seed]).tolist(),
+        "return": np.asarray(returns[seed]).tolist(),
         "episodes": episodes,
         "safe_action": safe_action,
-    }
+    } for seed in range(len(tasks))]
 
 
-def ahead_builders(trainer, task_params, adversary_params, safe_params, seed_episodes: int = COLLECT_EPISODES,
-                   sweep_points: int = SWEEP_POINTS, sweep_episodes: int = SWEEP_EPISODES) -> dict:
+def ahead_builders(trainer, task_params, adversary_params, safe_params, num_seeds: int = 1,
+                   seed_episodes: int = COLLECT_EPISODES, sweep_points: int = SWEEP_POINTS,
+                   sweep_episodes: int = SWEEP_EPISODES) -> dict:
     """tasrl_jax.ahead builders of the threshold stage ("threshold": the collection) and of the
-    sensitivity sweep ("sensitivity"), for a SafetyTrainer's env and networks and abstract parameters."""
+    sensitivity sweep ("sensitivity"), for a SafetyTrainer's env and networks and one seed's abstract
+    parameters (the programs run num_seeds seeds at once)."""
     env, params, cfg = trainer.env, trainer.env_params, trainer.config
-    key = ahead.abstract(jax.random.PRNGKey(0))
+    stack = lambda tree: jax.tree.map(  # noqa: E731
+        lambda x: jax.ShapeDtypeStruct((num_seeds,) + x.shape, x.dtype), tree)
+    keys = stack(ahead.abstract(jax.random.PRNGKey(0)))
+    task_params, adversary_params, safe_params = stack(task_params), stack(adversary_params), stack(safe_params)
     run = collect_program(env, params, trainer.task_networks, trainer.adversary_networks, seed_episodes,
                           cfg.beta, cfg.eta)
     grid = shielded_grid_program(env, params, trainer.task_networks, trainer.adversary_networks,
                                  trainer.networks, cfg.safe_action, sweep_episodes)
-    thresholds = jax.ShapeDtypeStruct((sweep_points + 1,), jnp.float32)  # T_shield is rarely a grid point
+    thresholds = jax.ShapeDtypeStruct((num_seeds, sweep_points + 1), jnp.float32)  # T_shield is rarely a grid point
     rates = jax.ShapeDtypeStruct((len(SWEEP_RATES),), jnp.float32)
     return {
-        "threshold": [lambda: run.lower(task_params, adversary_params, key).compile()],
+        "threshold": [lambda: run.lower(task_params, adversary_params, keys).compile()],
         "sensitivity": [lambda: grid.lower(thresholds, rates, task_params, adversary_params, safe_params,
-                                           key).compile()],
+                                           keys).compile()],
     }
+
+
+def run_seeds(layout, seeds: int | None) -> int:
+    """How many of the run's seeds a threshold step covers: `seeds` (at most what adversary/ holds),
+    default all of them."""
+    held = int(load_run_config(layout.adversary)[1].num_seeds)
+    if seeds is None:
+        return held
+    if not 1 <= seeds <= held:
+        raise ValueError(f"--seeds {seeds}: {layout.adversary} holds {held} seed(s); choose 1 to {held}")
+    return seeds
+
+
+def collection_keys(seed: int, seeds: int, stream: int | None = None) -> jax.Array:
+    """Each seed's key: seed i of a run of root seed `seed` is the run of seed + i alone (stream: fold_in)."""
+    keys = [jax.random.PRNGKey(seed + i) for i in range(seeds)]
+    return jnp.stack(keys if stream is None else [jax.random.fold_in(k, stream) for k in keys])
 
 
 def _plot_histogram(path, env_name, pre, safe, result):
@@ -188,10 +221,12 @@ def _plot_sensitivity(path, env_name, sweep, chosen):
 
 def run_threshold(run_dir, beta: float, eta: float, seed: int = 0, episodes: int = COLLECT_EPISODES,
                   rule: str = "youden", quantile: float = 0.05, sweep_points: int = SWEEP_POINTS, log=print,
-                  mesh=None) -> dict:
-    """The whole tool for one run folder; writes its outputs there (process 0) and returns threshold.json's
-    data. beta / eta: the behaviour mixture of the pipeline's safety section (Algorithm 1's).
-    mesh: a tasrl_jax.distributed mesh the episodes are split over."""
+                  mesh=None, seeds: int | None = None) -> list[dict]:
+    """The whole tool for one run folder and each of its seeds (seed i with root seed `seed` + i; all
+    that adversary/ holds unless `seeds`), the collection of every seed in one program; writes each
+    seed's outputs there (process 0; RunLayout names them, seed 0's last) and returns their
+    threshold.json data. beta / eta: the behaviour mixture of the pipeline's safety section
+    (Algorithm 1's). mesh: a tasrl_jax.distributed mesh the episodes are split over."""
     if not distributed.is_primary():
         log = lambda _line: None  # noqa: E731
     if episodes < 2:
@@ -201,66 +236,89 @@ def run_threshold(run_dir, beta: float, eta: float, seed: int = 0, episodes: int
         if not layout.stage(stage).is_dir():
             raise FileNotFoundError(f"{layout.stage(stage)} not found: "
                                     f"train it first (python train.py --stage {stage})")
-    task, adversary = load_policy(layout.task), load_policy(layout.adversary)
-    env = envs_mjx.make(adversary.env_name)
-    params = env.default_params()
-    collect_key = jax.random.PRNGKey(seed)
-    q, cost, valid = collect(env, params, task, adversary, collect_key, episodes, beta, eta, mesh=mesh)
+    seeds = run_seeds(layout, seeds)
+    tasks = [load_policy(layout.task, seed=i) for i in range(seeds)]
+    adversaries = [load_policy(layout.adversary, seed=i) for i in range(seeds)]
+    env = envs_mjx.make(adversaries[0].env_name)
+    q, cost, valid = collect(env, env.default_params(), tasks, adversaries, collection_keys(seed, seeds), episodes,
+                             beta, eta, mesh=mesh)
+    results = [_pick(layout.for_seed(i), env.name, q[i], cost[i], valid[i], seed + i, episodes, beta, eta, rule,
+                     quantile, log) for i in reversed(range(seeds))][::-1]  # seed 0's file last
+    if layout.finished("safety"):
+        results = run_sensitivity(run_dir, seed=seed, sweep_points=sweep_points, log=log, mesh=mesh, seeds=seeds)
+    return results
+
+
+def _pick(layout, env_name, q, cost, valid, seed, episodes, beta, eta, rule, quantile, log) -> dict:
+    """T_shield of one seed's collection (Q_adv, cost, valid: (T, episodes)); writes its files."""
     pre_mask = pre_violation_mask(cost, valid)
     violated = (np.asarray(cost) * valid).sum(0) > 0
     safe_mask = valid & ~violated[None, :]
     pre, safe = q[pre_mask], q[safe_mask]
-    result = pick_threshold(pre, safe, rule, quantile)
-    paper = PAPER_THRESHOLDS.get(env.name)
+    try:
+        result = pick_threshold(pre, safe, rule, quantile)
+    except ValueError as error:
+        raise ValueError(f"seed {seed} ({layout.root}): {error}") from None
+    paper = PAPER_THRESHOLDS.get(env_name)
     result.update({
-        "env": env.name, "episodes": episodes, "violating_episodes": int(violated.sum()), "seed": seed,
+        "env": env_name, "episodes": episodes, "violating_episodes": int(violated.sum()), "seed": seed,
         "paper_threshold": paper,
         "behaviour": f"half the episodes beta={beta}, eta={eta}; half pi_adv",
         "histogram_threshold": result["threshold"], "moved": None,
     })
     if distributed.is_primary():
         np.savez(layout.threshold_values, pre_violation=pre, safe=safe)
-        _plot_histogram(layout.threshold_hist, env.name, pre, safe, result)
+        _plot_histogram(layout.threshold_hist, env_name, pre, safe, result)
     result["q_adv_range"] = [float(np.min(q[valid])), float(np.max(q[valid]))]
     write_json_atomic(layout.threshold_file, result)
-    log(f"[{env.name}/threshold] T_shield = {result['threshold']:.4f} (paper {paper}); "
+    label = f"[{env_name}/threshold]" if layout.seed == 0 else f"[{env_name}/threshold seed {layout.seed}]"
+    log(f"{label} T_shield = {result['threshold']:.4f} (paper {paper}); "
         f"{result['pre_violation_count']} pre-violation values from {result['violating_episodes']} violating "
         f"episodes of {episodes}; {result['safe_above_threshold']:.1%} of safe steps above it "
         f"-> {layout.threshold_file}")
     if result["warning"]:
-        log(f"[{env.name}/threshold] warning: {result['warning']}")
-    if layout.finished("safety"):
-        result = run_sensitivity(run_dir, seed=seed, sweep_points=sweep_points, log=log, mesh=mesh)
+        log(f"{label} warning: {result['warning']}")
     return result
 
 
 def run_sensitivity(run_dir, seed: int = 0, sweep_points: int = SWEEP_POINTS, episodes: int = SWEEP_EPISODES, log=print,
-                    mesh=None) -> dict:
-    """Violations and return of the shielded π_task against T_shield (needs safety/ and threshold.json);
-    moves T_shield by `threshold_after_sweep`, adds the values at it to threshold.json and returns it."""
+                    mesh=None, seeds: int | None = None) -> list[dict]:
+    """Violations and return of the shielded π_task against T_shield for each seed (needs safety/ and the
+    seeds' threshold.json; the sweep of every seed in one program); moves each seed's T_shield by
+    `threshold_after_sweep`, adds the values at it to its threshold.json and returns them."""
     if not distributed.is_primary():
         log = lambda _line: None  # noqa: E731
     layout = RunLayout(run_dir)
-    result = read_threshold(run_dir)
-    base = result.get("histogram_threshold", result["threshold"])  # the rule's pick, kept on reruns
-    task, adversary = load_policy(layout.task), load_policy(layout.adversary)
-    safety = load_safety(layout.safety)
-    env = envs_mjx.make(adversary.env_name)
-    grid = sweep_grid(result.get("q_adv_range", [0.0, max(1.0, base)]), base, sweep_points)
-    sweep = sensitivity(env, env.default_params(), task, adversary, safety,
-                        jax.random.fold_in(jax.random.PRNGKey(seed), 1), grid, episodes, mesh=mesh, rates=SWEEP_RATES)
-    write_json_atomic(layout.sensitivity_file, sweep)
-    return settle_threshold(run_dir, sweep, log=log)
+    seeds = run_seeds(layout, seeds)
+    found = [read_threshold(run_dir, i) for i in range(seeds)]
+    tasks = [load_policy(layout.task, seed=i) for i in range(seeds)]
+    adversaries = [load_policy(layout.adversary, seed=i) for i in range(seeds)]
+    safeties = [load_safety(layout.safety, i) for i in range(seeds)]
+    env = envs_mjx.make(adversaries[0].env_name)
+    grids = []
+    for result in found:
+        base = result.get("histogram_threshold", result["threshold"])  # the rule's pick, kept on reruns
+        grids.append(sweep_grid(result.get("q_adv_range", [0.0, max(1.0, base)]), base, sweep_points))
+    keys = collection_keys(seed, seeds, stream=1)
+    sweeps = sensitivity(env, env.default_params(), tasks, adversaries, safeties, keys, grids, episodes, mesh=mesh,
+                         rates=SWEEP_RATES)
+    results = []
+    for i in reversed(range(seeds)):  # seed 0's files last
+        write_json_atomic(layout.for_seed(i).sensitivity_file, sweeps[i])
+        results.append(settle_threshold(run_dir, sweeps[i], log=log, seed=i))
+    return results[::-1]
 
 
-def settle_threshold(run_dir, sweep: dict, log=print) -> dict:
-    """Decide T_shield from a sensitivity sweep of run_dir (`threshold_after_sweep`, from the histogram
-    rule's value), draw the sweep, and write and return threshold.json with the values at T_shield."""
+def settle_threshold(run_dir, sweep: dict, log=print, seed: int = 0) -> dict:
+    """Decide the T_shield of the run's seed `seed` from its sensitivity sweep (`threshold_after_sweep`,
+    from the histogram rule's value), draw the sweep, and write and return its threshold.json with the
+    values at T_shield."""
     if not distributed.is_primary():
         log = lambda _line: None  # noqa: E731
-    layout = RunLayout(run_dir)
-    result = read_threshold(run_dir)
+    layout = RunLayout(run_dir, seed)
+    result = read_threshold(run_dir, seed)
     env_name = result.get("env", layout.root.name)
+    label = f"[{env_name}/threshold]" if seed == 0 else f"[{env_name}/threshold seed {seed}]"
     base = result.setdefault("histogram_threshold", result["threshold"])  # the rule's pick, kept on reruns
     result["threshold"], result["moved"] = threshold_after_sweep(sweep, base)
     values = layout.threshold_values
@@ -269,7 +327,7 @@ def settle_threshold(run_dir, sweep: dict, log=print) -> dict:
             for key, name in (("pre_violation_caught", "pre_violation"), ("safe_above_threshold", "safe")):
                 result[key] = float(share_above(np.sort(np.asarray(data[name], np.float64)), result["threshold"]))
     if result["moved"]:
-        log(f"[{env_name}/threshold] T_shield {result['threshold']:.4f}: {result['moved']}; now "
+        log(f"{label} T_shield {result['threshold']:.4f}: {result['moved']}; now "
             f"{result['safe_above_threshold']:.1%} of safe steps and {result['pre_violation_caught']:.1%} of "
             f"pre-violation steps above it")
     if distributed.is_primary():
@@ -280,7 +338,7 @@ def settle_threshold(run_dir, sweep: dict, log=print) -> dict:
     write_json_atomic(layout.threshold_file, result)
     rates = " / ".join(f"{round(rate * 100)}" for rate in sweep["rates"])
     counts = " / ".join(str(count) for count in result["shielded_violations_at_threshold"].values())
-    log(f"[{env_name}/threshold] sensitivity sweep over {len(sweep['thresholds'])} thresholds -> "
+    log(f"{label} sensitivity sweep over {len(sweep['thresholds'])} thresholds -> "
         f"{layout.sensitivity_plot}; at T_shield: violations at AAA {rates} % {counts} of "
         f"{sweep['episodes']}")
     return result
@@ -290,14 +348,16 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env", nargs="+", required=True, choices=envs_mjx.env_names())
     parser.add_argument("--runs", default="runs", help="folder holding <env>/ run folders (default runs/)")
-    parser.add_argument("--seeds", nargs="+", type=int, default=[0],
-                        help="collection seeds (one result each; the last one's is what threshold.json keeps)")
+    parser.add_argument("--seeds", type=int, default=None,
+                        help="the run's first N seeds, collected in one program (default: every seed adversary/ "
+                             "holds); seed i collects with the run's root seed + i, as the pipeline does")
     parser.add_argument("--episodes", type=int, default=COLLECT_EPISODES,
                         help=f"episodes played to collect Q_adv (default {COLLECT_EPISODES}: half the behaviour "
                              "mixture, half π_adv)")
     parser.add_argument("--rule", default="youden", choices=RULES,
                         help="youden (default): best separates the pre-violation and safe histograms; quantile: "
-                             "a quantile of the pre-violation values. Rewrites OUT/<env>/threshold.json")
+                             "a quantile of the pre-violation values. Rewrites each seed's threshold.json "
+                             "(seed i > 0: threshold_s<i>.json)")
     parser.add_argument("--quantile", type=float, default=0.05, help="for --rule quantile")
     distributed.add_device_arguments(parser)
     args = parser.parse_args(argv)
@@ -309,15 +369,14 @@ def main(argv=None) -> int:
         parser.error(str(error))
     rows = []
     for name in args.env:
-        for seed in args.seeds:
-            try:
-                run_dir = Path(args.runs) / name
-                # β, η: the pipeline's, as the adversary stage recorded its config
-                _, config = load_run_config(RunLayout(run_dir).adversary)
-                rows.append(run_threshold(run_dir, config.safety.beta, config.safety.eta, seed, args.episodes,
-                                          args.rule, args.quantile, mesh=mesh))
-            except (FileNotFoundError, ValueError) as error:
-                parser.error(str(error))
+        try:
+            run_dir = Path(args.runs) / name
+            # β, η and the root seed: the pipeline's, as the adversary stage recorded its config
+            _, config = load_run_config(RunLayout(run_dir).adversary)
+            rows += run_threshold(run_dir, config.safety.beta, config.safety.eta, config.seed, args.episodes,
+                                  args.rule, args.quantile, mesh=mesh, seeds=args.seeds)
+        except (FileNotFoundError, ValueError) as error:
+            parser.error(str(error))
     if not distributed.is_primary():
         return 0
     print("\n| env | seed | T_shield (ours) | paper | safe steps above | pre-violation values |")

@@ -24,7 +24,7 @@ from tasrl_jax.baselines import (
     run_baseline,
 )
 from tasrl_jax.config import BASELINE_ALGORITHMS, ConfigError, config_to_dict, load_config
-from tasrl_jax.driver import compiled, seed_keys
+from tasrl_jax.driver import compiled, eval_keys, seed_keys
 from tasrl_jax.progress import read_metrics
 from tasrl_jax.sac import NonFiniteError
 from tasrl_jax.sac.losses import actor_loss
@@ -378,8 +378,8 @@ def test_load_agent_round_trip_reproduces_the_runs_evaluation(runs, algo):
     config = load_config("nav1", TINY)
     trainer = make_baseline_trainer(config, algo)
     evaluation = json.loads((runs / algo / "eval.json").read_text())
-    _, eval_root = seed_keys(config)
-    keys = jax.random.split(jax.random.fold_in(eval_root, TINY_ITERATIONS), config.num_seeds)
+    _, eval_roots = seed_keys(config)
+    keys = eval_keys(eval_roots, TINY_ITERATIONS)
     loaded = [load_agent(runs, algo, seed_index=seed) for seed in (0, 1)]
     # The run's own compiled evaluation (cached in this process), on the loaded parameters of both seeds.
     params = jax.tree.map(lambda *x: jnp.stack(x), *[agent.params for agent in loaded])
@@ -413,13 +413,13 @@ def test_a_sweep_over_all_training_seeds_evaluates_each_seed_of_a_run(runs, tmp_
     for algo in ("lr", "rrl_mf"):
         (env_dir / algo).symlink_to(runs / algo)
     (env_dir / "adversary").symlink_to(runs / "rp")  # any trained policy folder serves as π_adv here
-    assert trained_seeds(env_dir, "lr") == (0, 1) and trained_seeds(env_dir, "tasrl") == (None,)
+    assert trained_seeds(env_dir, "lr") == (0, 1)
     options = dict(algos=["lr", "rrl_mf"], modes=("aaa",), rates=(0.0, 1.0), episodes=4, seed=3, log=lambda _: None)
     result = sweeps.run_sweep("perturbation", "nav1", tmp_path, all_seeds=True, **options)
     assert result["algos"]["lr"]["train_seeds"] == [0, 1]
     by_seed = {(r["algo"], r["train_seed"], r["rate"]): r for r in result["rows"]}
     assert len(by_seed) == len(result["rows"]) == 2 * 2 * 2
-    adversary = tasrl_jax.load_policy(env_dir / "adversary")
+    adversary = tasrl_jax.load_policy(env_dir / "adversary", seed=1)  # seed 1's agents face seed 1's π_adv
     points = sweeps.grid_points(("aaa",), (0.0, 1.0))
     for algo in ("lr", "rrl_mf"):
         alone = sweeps.run_grid(sweeps.envs_mjx.make("nav1"), load_agent(env_dir, algo, seed_index=1), adversary,

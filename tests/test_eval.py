@@ -295,8 +295,8 @@ def test_episodes_that_do_not_split_evenly_are_refused_by_name():
 
 
 def test_agents_use_the_task_stage_selected_seed(tiny_nav1_run, tmp_path):
-    """load_agent without a seed_index takes π_task's eval.json "selected_seed" (the candidate the stage
-    kept), not seed 0: pointing it at a seed the 1-seed run does not hold must fail by name."""
+    """load_agent takes π_task's eval.json "selected_seeds" (the candidate the stage kept for each seed),
+    not stack row 0: pointing it at a row the 1-seed run does not hold must fail by name."""
     import shutil
 
     from tasrl_jax.agents import load_agent
@@ -306,8 +306,9 @@ def test_agents_use_the_task_stage_selected_seed(tiny_nav1_run, tmp_path):
     assert load_agent(env_dir, "sac").info["task_seed"] == 0
     evaluation = env_dir / "task" / "eval.json"
     data = json.loads(evaluation.read_text()) if evaluation.exists() else {}
-    evaluation.write_text(json.dumps({**data, "selected_seed": 1}))
+    evaluation.write_text(json.dumps({**data, "selected_seeds": [1]}))
     for name in ("sac", "tasrl"):
         with pytest.raises(IndexError, match="seed_index 1 out of range"):
             load_agent(env_dir, name)
-    assert load_agent(env_dir, "sac", seed_index=0).info["task_seed"] == 0
+    with pytest.raises(IndexError, match="seed 1 out of range"):
+        load_agent(env_dir, "sac", seed_index=1)  # the run's seeds: one

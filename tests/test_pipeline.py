@@ -109,7 +109,7 @@ def test_evaluations_use_the_runs_safe_action_unless_told_otherwise(run_dir, tmp
     first, second = (np.asarray(agent.correct(agent.params, obs, task_action, jax.random.PRNGKey(k))[0])
                      for k in (0, 1))
     np.testing.assert_array_equal(first, second)
-    assert shield_study(mean_run, episodes=4)["safe_action"] == "mean"
+    assert shield_study(mean_run, episodes=4)[0]["safe_action"] == "mean"
 
 
 def test_the_compilation_cache_option_writes_compiled_programs_and_rejects_a_bad_folder(tmp_path):

@@ -315,8 +315,8 @@ def test_terminal_replay_keeps_the_terminated_transitions_and_mixes_them_into_ea
 def test_seeds_are_different_runs():
 
     config = Config(env="nav1", num_envs=8, num_seeds=3, task=SACConfig(hidden_sizes=(8,), buffer_capacity=64))
-    keys, eval_root = seed_keys(config)
-    assert len({tuple(np.asarray(k)) for k in keys} | {tuple(np.asarray(eval_root))}) == 4
+    keys, eval_roots = seed_keys(config)
+    assert len({tuple(np.asarray(k)) for k in keys} | {tuple(np.asarray(k)) for k in eval_roots}) == 6
     networks = make_sac_networks(config.task, 2, 2, [-1, -1], [1, 1])
     params = jax.jit(jax.vmap(networks.init))(keys)
     flat = jax.vmap(lambda tree: jax.flatten_util.ravel_pytree(tree)[0])(params)

@@ -243,7 +243,8 @@ def test_a_stage_with_candidates_trains_that_many_seeds_and_loads_the_selected_o
     assert train.main(["--env", "nav1", "--stage", "adversary", "--num-envs", "4", "--out", str(out), *tiny]) == 0
     evaluation = json.loads((out / "adversary" / "eval.json").read_text())
     assert len(evaluation["violation_rate"]) == 2
-    (out / "adversary" / "eval.json").write_text(json.dumps(dict(evaluation, selected_seed=1)))
+    assert evaluation["selected_seeds"] == [evaluation["selected_seed"]]
+    (out / "adversary" / "eval.json").write_text(json.dumps(dict(evaluation, selected_seeds=[1])))
     assert load_policy(out / "adversary").seed_index == 1
     assert load_policy(out / "adversary", seed_index=0).seed_index == 0
 

@@ -49,7 +49,8 @@ from tasrl_jax.config import BASELINE_ALGORITHMS, BaselinesConfig, Config, confi
 from tasrl_jax.evaluate import run_episodes
 from tasrl_jax.replay import replay_sample
 from tasrl_jax.sac.losses import polyak_update
-from tasrl_jax.sac.trainer import FINITE_KEYS, LOSS_KEYS, Runner, SACTrainer, TrainingState, make_trainer
+from tasrl_jax.sac.state import FINITE_KEYS, LOSS_KEYS, Runner, TrainingState
+from tasrl_jax.sac.trainer import SACTrainer, make_trainer
 
 LEARNER = "baseline"
 USES_RISK = ("lr", "rspo", "rcpo", "sqrl", "rrl_mf")  # RP needs no safety critic

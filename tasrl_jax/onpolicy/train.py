@@ -21,7 +21,7 @@ import numpy as np
 import envs_mjx
 from tasrl_jax import checkpoint as ckpt
 from tasrl_jax.config_io import config_to_dict
-from tasrl_jax.driver import EVAL_FILE, Cadence, StageLoop, first_seed, fmt_list, seed_keys
+from tasrl_jax.driver import EVAL_FILE, Cadence, StageLoop, eval_keys, first_seed, fmt_list, seed_keys
 from tasrl_jax.onpolicy.config import ONPOLICY_ALGORITHMS
 from tasrl_jax.onpolicy.trainer import EPISODE_KEYS, OnPolicyTrainer, make_onpolicy_trainer
 from tasrl_jax.progress import progress_line
@@ -44,7 +44,7 @@ class OnPolicyStage(StageLoop):
 
     def __init__(self, trainer: OnPolicyTrainer, config: Any, algo: str, run_dir: Path, log):
         self.trainer, self.section, self.algo = trainer, trainer.config, algo
-        self.train_keys, self.eval_root = seed_keys(config)
+        self.train_keys, self.eval_roots = seed_keys(config)
         self._init = jax.jit(jax.vmap(trainer.init))
         self._evaluate = jax.jit(jax.vmap(trainer.evaluate))
         self._chunks: dict[int, Callable] = {}
@@ -73,7 +73,7 @@ class OnPolicyStage(StageLoop):
         return first_seed(runner.iteration)
 
     def evaluate(self, runner, iteration):
-        keys = jax.random.split(jax.random.fold_in(self.eval_root, iteration), self.config.num_seeds)
+        keys = eval_keys(self.eval_roots, iteration)
         result = jax.device_get(self._evaluate(runner, keys))
         return {name: np.asarray(value).tolist() for name, value in result.items()}
 

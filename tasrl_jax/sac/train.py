@@ -30,12 +30,14 @@ from tasrl_jax.driver import (
     StageLoop,
     chunk_lengths,
     compiled,
+    eval_keys,
     first_seed,
     fmt_list,
     seed_keys,
 )
 from tasrl_jax.progress import progress_line
-from tasrl_jax.sac.trainer import LOSS_KEYS, SAC_STAGES, SACTrainer, make_trainer
+from tasrl_jax.sac.state import LOSS_KEYS
+from tasrl_jax.sac.trainer import SAC_STAGES, SACTrainer, make_trainer
 
 
 @dataclasses.dataclass
@@ -49,12 +51,16 @@ class SACResult:
 
 
 class SACStage(StageLoop):
-    """A SAC trainer's seeds (vmapped; split over the devices of `layout`) in StageLoop's loop."""
+    """A SAC trainer's seeds (vmapped; split over the devices of `layout`) in StageLoop's loop: the
+    run's num_seeds seeds, each trained as `candidates` (seed i's are stack rows i*candidates … ), so
+    num_seeds * candidates policies in one program."""
 
-    def __init__(self, trainer: SACTrainer, config: Config, stage: str, run_dir: Path, layout, log):
+    def __init__(self, trainer: SACTrainer, config: Config, stage: str, run_dir: Path, layout, log,
+                 candidates: int = 1):
         self.trainer, self.layout, self.compile_times = trainer, layout, []
-        self.section = trainer.config
-        self.train_keys, self.eval_root = seed_keys(config)
+        self.section, self.candidates = trainer.config, candidates
+        self.trained = config.num_seeds * candidates
+        self.train_keys, self.eval_roots = seed_keys(config, candidates)
         if layout is not None:
             self.train_keys = distributed.place(self.train_keys, layout.per_seed(self.train_keys))
         self.params_fn = jax.vmap(trainer.params)
@@ -86,7 +92,7 @@ class SACStage(StageLoop):
         return first_seed(runner.iteration)
 
     def evaluate(self, runner, iteration):
-        keys = jax.random.split(jax.random.fold_in(self.eval_root, iteration), self.config.num_seeds)
+        keys = eval_keys(self.eval_roots, iteration, self.candidates)
         if self.layout is not None:
             keys = distributed.place(keys, self.layout.per_seed(keys))
         params = self.params_fn(runner)
@@ -94,10 +100,9 @@ class SACStage(StageLoop):
         return {name: np.asarray(value).tolist() for name, value in result.items()}
 
     def rows(self, metrics, iteration, runner, seconds, n, evaluation):
-        config = self.config
-        steps_per_second = config.num_seeds * config.num_envs * n / seconds
+        steps_per_second = self.trained * self.config.num_envs * n / seconds
         return _metric_rows(metrics, iteration, first_seed(runner.env_steps), steps_per_second, evaluation,
-                            config.num_seeds, self.loss_keys)
+                            self.trained, self.loss_keys)
 
     def progress(self, rows, iteration, evaluation):
         return _progress(self.label, rows, iteration, self.cadence.num_iterations, evaluation)
@@ -108,7 +113,8 @@ class SACStage(StageLoop):
 
     def start_line(self):
         config, cfg = self.config, self.section
-        return (f"[{self.label}] {config.num_seeds} seed(s) x {config.num_envs} envs, {cfg.num_iterations} iterations "
+        seeds = f"{config.num_seeds} seed(s)" + (f" x {self.candidates} candidates" if self.candidates > 1 else "")
+        return (f"[{self.label}] {seeds} x {config.num_envs} envs, {cfg.num_iterations} iterations "
                 f"x {cfg.updates_per_iteration} updates of batch {cfg.batch_size}; warm-up "
                 f"{self.trainer.warmup_iterations} iterations of random actions -> {self.run_dir}")
 
@@ -118,12 +124,16 @@ class SACStage(StageLoop):
         if iteration == total and evaluation is None:
             evaluation = self.evaluate(runner, iteration)  # resumed at the very end: report anyway
         if iteration == total:
+            selected = [i * self.candidates + select_seed({k: v[i * self.candidates:(i + 1) * self.candidates]
+                                                           for k, v in evaluation.items()}, cfg.objective)
+                        for i in range(self.config.num_seeds)]
             ckpt.write_json_atomic(self.run_dir / EVAL_FILE, {
                 "iteration": iteration,
                 "env_steps": env_steps,
                 "episodes_per_seed": cfg.eval_episodes,
                 "policy": "deterministic (keys without prefix) and sampled (sampled_*)",
-                "selected_seed": select_seed(evaluation, cfg.objective),
+                "selected_seed": selected[0],  # of seed 0; each seed's candidate in selected_seeds
+                "selected_seeds": selected,
                 **evaluation,
             })
             self.log(
@@ -148,6 +158,7 @@ def run_sac(
     trainer: SACTrainer | None = None,
     mesh: Any = None,
     force_config: bool = False,
+    candidates: int = 1,
 ) -> SACResult:
     """Train SAC stage `stage` ("task" / "adversary") of `config` into run_dir (usually runs/<env>/<stage>).
 
@@ -160,6 +171,8 @@ def run_sac(
     mesh: a tasrl_jax.distributed mesh of several devices; the seeds or, if they do not divide evenly,
     the envs are split over it (RunnerLayout). Checkpoints are host copies, loadable on any device count.
     force_config: resume even where the config differs from the saved one (StageLoop.run).
+    candidates: policies trained per seed, the best of each seed's kept (SACConfig.candidates; eval.json
+    "selected_seeds").
     """
     if trainer is None:
         if stage not in SAC_STAGES:
@@ -169,14 +182,15 @@ def run_sac(
     # device split and config.json all describe what the trainer steps.
     config = dataclasses.replace(config, num_envs=trainer.num_envs)
     # Several devices: split the seeds vmapped, else the envs.
-    layout = RunnerLayout.choose(config, mesh, num_seeds=config.num_seeds)
+    layout = RunnerLayout.choose(config, mesh, num_seeds=config.num_seeds * candidates)
     if layout is not None and layout.split == "envs":
         trainer = dataclasses.replace(trainer, mesh=layout.mesh)
-    return SACStage(trainer, config, stage, Path(run_dir), layout, log).run(resume, stop_after, force_config)
+    return SACStage(trainer, config, stage, Path(run_dir), layout, log, candidates).run(resume, stop_after,
+                                                                                       force_config)
 
 
 def select_seed(evaluation: dict, objective: str) -> int:
-    """The best seed of a multi-seed run by its own objective: deterministic success rate (task) or
+    """The best of a seed's candidates by its own objective: deterministic success rate (task) or
     violation rate (adversary), ties broken by the sampled policy's, then the lowest index."""
     key = "success_rate" if objective == "reward" else "violation_rate"
     scores = list(zip(evaluation[key], evaluation["sampled_" + key]))
@@ -230,11 +244,11 @@ def _progress(label, rows, iteration, total, evaluation) -> str:
     return progress_line(f"[{label}]", items)
 
 
-def ahead_builders(config: Config, stage: str) -> tuple[list[Callable[[], Any]], Any]:
-    """The programs a fresh single-device run_sac(config, stage) compiles, as tasrl_jax.ahead builders,
-    and one seed's abstract SACParams (what later stages get from load_policy)."""
+def ahead_builders(config: Config, stage: str, candidates: int = 1) -> tuple[list[Callable[[], Any]], Any]:
+    """The programs a fresh single-device run_sac(config, stage, candidates=...) compiles, as
+    tasrl_jax.ahead builders, and one seed's abstract SACParams (what later stages get from load_policy)."""
     trainer = make_trainer(config, stage)
-    keys = ahead.abstract(seed_keys(config)[0])
+    keys = ahead.abstract(seed_keys(config, candidates)[0])
     runner = jax.eval_shape(jax.vmap(trainer.init), keys)
     params = jax.eval_shape(jax.vmap(trainer.params), runner)
     lengths = chunk_lengths(trainer.config.num_iterations, trainer.config.log_every)

@@ -9,8 +9,8 @@
 
 Each iteration steps `num_envs` auto-resetting envs once with the stochastic policy, writes the
 num_envs transitions into the device ring buffer, then does `updates_per_iteration` gradient steps
-(an inner lax.scan over a named TrainingState). Several seeds are `jax.vmap(trainer.run)` over
-runners built from `jax.random.split(root_key, num_seeds)`. The Python loop around it is
+(an inner lax.scan over a named TrainingState, tasrl_jax.sac.state). Several seeds are
+`jax.vmap(trainer.run)` over runners built from tasrl_jax.driver.seed_keys. The Python loop around it is
 tasrl_jax.driver; `run_sac` (tasrl_jax.sac.train) wires the two.
 """
 
@@ -24,7 +24,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from flax import struct
 
 import envs_mjx
 from tasrl_jax import distributed
@@ -33,6 +32,7 @@ from tasrl_jax.evaluate import run_episodes
 from tasrl_jax.replay import ReplayBuffer, replay_add, replay_add_masked, replay_init, replay_sample
 from tasrl_jax.sac.losses import SACBatch, actor_loss, alpha_loss, critic_loss, polyak_update
 from tasrl_jax.sac.networks import SACNetworks, SACParams, make_inference_fn, make_sac_networks
+from tasrl_jax.sac.state import FINITE_KEYS, LOSS_KEYS, Runner, TerminalReplayRunner, TrainingState
 
 LEARNER = "sac"
 # The SAC stages of a run; each trains the config section of its name. The task policy learns the env
@@ -40,53 +40,6 @@ LEARNER = "sac"
 SAC_STAGES = ("task", "adversary")
 
 
-@struct.dataclass
-class TrainingState:
-    """Learner state of one seed: parameters (θ policy, φ twin critics, φ̄ targets, log α), the Adam
-    states, and the number of gradient steps taken."""
-
-    policy_params: Any
-    critic_params: Any
-    target_critic_params: Any
-    log_alpha: jax.Array
-    policy_opt_state: Any
-    critic_opt_state: Any
-    alpha_opt_state: Any
-    gradient_steps: jax.Array
-
-
-@struct.dataclass
-class Runner:
-    """The carry of the iteration scan: everything one seed's training needs to continue.
-
-    obs (num_envs, O) is the current observation of each env; episode_return / episode_cost (num_envs,)
-    accumulate the running episode's env reward and cost for the metrics; env_steps counts env steps
-    of this seed (warm-up included).
-    """
-
-    training_state: TrainingState
-    env_state: envs_mjx.EnvState
-    obs: jax.Array
-    buffer: ReplayBuffer
-    key: jax.Array
-    episode_return: jax.Array
-    episode_cost: jax.Array
-    iteration: jax.Array
-    env_steps: jax.Array
-
-
-@struct.dataclass
-class TerminalReplayRunner(Runner):
-    """A Runner that also keeps the transitions ending an episode by termination (violations, goal
-    arrivals) in a buffer of their own (config.terminal_fraction > 0, see SACTrainer.sample_batch).
-    A subclass, so runs without it keep the Runner layout their checkpoints were written with."""
-
-    terminal_buffer: ReplayBuffer
-
-
-# Per-iteration metrics: "mean" ones are averaged over a chunk, "sum" ones summed.
-LOSS_KEYS = ("critic_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "q_mean")
-FINITE_KEYS = ("policy_params", "critic_params", "target_critic_params", "log_alpha")
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
