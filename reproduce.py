@@ -5,13 +5,15 @@
     python reproduce.py --envs nav1 --seeds 1 --dry-run  # the plan and what is already done
     python reproduce.py --only tables                    # re-render results/paper/ from saved sweeps
 
-Layout: RUNS/s<S>/<env>/ is one training seed's run folder (`train.py --env E --seed S`): the TAS-RL
-pipeline (task/, adversary/, threshold.json, safety/, summary.json) and every baseline (<algo>/) beside
-it, evaluated under that folder's π_adv. Sweeps go to RUNS/s<S>/results/<env>/; the tables merge the
-seeds into OUT/<env>/ (default results/paper/): perturbation (Tables 6-8, with the paper's rows),
-dynamics (Table 5, nav1 and nav2), the threshold histograms and sensitivity sweeps and the training
-curves (Fig. 4) of every seed, and OUT/README.md indexing them. A finished step is reused, an
-interrupted training stage resumed (train.py's rules), so the command can be run again after a stop.
+Layout: RUNS/<env>/ is one run folder of every seed (`train.py --env E --seeds N`: each stage trains
+the N seeds in one program, seed i being the run of seed i alone): the TAS-RL pipeline (task/,
+adversary/, safety/, each seed's threshold and summary files) and every baseline (<algo>/) beside it;
+seed i's agents are evaluated under seed i's π_adv. Sweeps (`eval.py --all-seeds`) go to
+RUNS/results/<env>/, the tables to OUT/<env>/ (default results/paper/): perturbation (Tables 6-8, with
+the paper's rows), dynamics (Table 5, nav1 and nav2), the threshold histograms and sensitivity sweeps
+and the training curves (Fig. 4) of every seed, and OUT/README.md indexing them. A finished step is
+reused, an interrupted training stage resumed (train.py's rules), so the command can be run again
+after a stop.
 """
 
 from __future__ import annotations
@@ -48,38 +50,38 @@ class Step:
     kind: str  # "train" | "sweep"
 
 
-def run_folder(runs: Path, seed: int, env: str) -> Path:
-    return runs / f"s{seed}" / env
+def run_folder(runs: Path, env: str) -> Path:
+    return runs / env
 
 
-def sweep_file(runs: Path, seed: int, env: str, sweep: str) -> Path:
-    return runs / f"s{seed}" / "results" / env / f"{sweep}.json"
+def sweep_file(runs: Path, env: str, sweep: str) -> Path:
+    return runs / "results" / env / f"{sweep}.json"
 
 
 def plan(envs, seeds: int, algos, runs: Path, extra: list[str] = ()) -> list[Step]:
-    """Every step of the study, in the order it runs: per seed and env, the pipeline, each baseline,
-    then the sweeps. `extra` arguments go to every train.py call (e.g. --set budgets)."""
+    """Every step of the study, in the order it runs: per env, the pipeline and each baseline (every
+    seed in one program), then the sweeps (every seed). `extra` arguments go to every train.py call
+    (e.g. --set budgets)."""
     steps = []
     baselines = [a for a in algos if a not in ("tasrl", "sac")]
-    for seed in range(seeds):
-        for env in envs:
-            folder = run_folder(runs, seed, env)
-            layout = RunLayout(folder)
-            common = ["--env", env, "--seed", str(seed), "--out", str(folder), *extra]
-            steps.append(Step(f"{env} seed {seed}: TAS-RL pipeline", lambda common=common: train_cli.main(common),
-                              lambda layout=layout: layout.summary_file.exists(), "train"))
-            for algo in baselines:
-                steps.append(Step(f"{env} seed {seed}: {algo}",
-                                  lambda common=common, algo=algo: train_cli.main([*common, "--algo", algo]),
-                                  lambda layout=layout, algo=algo: layout.finished(algo), "train"))
-            for sweep in SWEEPS:
-                if sweep == "dynamics" and env not in DYNAMICS_ENVS:
-                    continue
-                target = sweep_file(runs, seed, env, sweep)
-                arguments = ["--env", env, "--sweep", sweep, "--runs", str(folder.parent),
-                             "--out", str(target.parent.parent), "--algos", *algos]
-                steps.append(Step(f"{env} seed {seed}: {sweep} sweep", lambda a=arguments: eval_cli.main(a),
-                                  lambda target=target: _has_algos(target, algos), "sweep"))
+    for env in envs:
+        folder = run_folder(runs, env)
+        layout = RunLayout(folder)
+        common = ["--env", env, "--seeds", str(seeds), "--out", str(folder), *extra]
+        steps.append(Step(f"{env}: TAS-RL pipeline", lambda common=common: train_cli.main(common),
+                          lambda layout=layout: layout.summary_file.exists(), "train"))
+        for algo in baselines:
+            steps.append(Step(f"{env}: {algo}",
+                              lambda common=common, algo=algo: train_cli.main([*common, "--algo", algo]),
+                              lambda layout=layout, algo=algo: layout.finished(algo), "train"))
+        for sweep in SWEEPS:
+            if sweep == "dynamics" and env not in DYNAMICS_ENVS:
+                continue
+            target = sweep_file(runs, env, sweep)
+            arguments = ["--env", env, "--sweep", sweep, "--runs", str(runs), "--out", str(target.parent.parent),
+                         "--algos", *algos, "--all-seeds"]
+            steps.append(Step(f"{env}: {sweep} sweep", lambda a=arguments: eval_cli.main(a),
+                              lambda target=target: _has_algos(target, algos), "sweep"))
     return steps
 
 
@@ -93,51 +95,37 @@ def _has_algos(saved: Path, algos) -> bool:
         return False
 
 
-def merge_seeds(results: list[dict]) -> dict:
-    """One sweep result from several training seeds' (rows keep their train_seed)."""
-    merged = dict(results[0])
-    merged["rows"] = [dict(row, train_seed=seed) for seed, result in enumerate(results) for row in result["rows"]]
-    merged["algos"] = {}
-    for result in results:
-        for algo, info in result["algos"].items():
-            entry = merged["algos"].setdefault(algo, dict(info, train_seeds=[]))
-            entry["train_seeds"].append(len(entry["train_seeds"]))
-    merged["runs"] = ", ".join(result["runs"] for result in results)
-    return merged
-
-
 def render(envs, seeds: int, runs: Path, out: Path, log=print) -> list[Path]:
-    """results/paper/ from the saved sweeps and run folders (no training): the merged tables and
-    figures, the threshold pictures and training curves of every seed, and an index."""
+    """results/paper/ from the saved sweeps and run folders (no training): the tables and figures, the
+    threshold pictures of every seed, the training curves, and an index."""
     written = []
     index = ["# The paper's MuJoCo study", "",
              f"Seeds 0-{seeds - 1}; each table cell gives one value per training seed (s0 / s1 / ...).", ""]
     for env in envs:
         for sweep in SWEEPS:
-            found = [sweep_file(runs, seed, env, sweep) for seed in range(seeds)]
-            if not all(path.exists() for path in found):
+            found = sweep_file(runs, env, sweep)
+            if not found.exists():
                 continue
-            merged = merge_seeds([json.loads(path.read_text()) for path in found])
-            paths = write_results(merged, out)
+            paths = write_results(json.loads(found.read_text()), out)
             written += paths.values()
             index.append(f"- {env} {sweep}: [{paths['md'].name}]({env}/{paths['md'].name})")
         figures = out / env / "figures"
         figures.mkdir(parents=True, exist_ok=True)
         for seed in range(seeds):
-            layout = RunLayout(run_folder(runs, seed, env))
+            layout = RunLayout(run_folder(runs, env), seed)
             for source, name in ((layout.threshold_hist, "threshold_histogram"),
                                  (layout.sensitivity_plot, "threshold_sensitivity")):
                 if source.exists():
                     target = figures / f"{env}_{name}_seed{seed}.png"
                     shutil.copyfile(source, target)
                     written.append(target)
-            for name, stages in (("sac_training_curves", ("task", "adversary")),
-                                 ("safety_training_curves", ("safety",))):
-                folders = [layout.stage(s) for s in stages if (layout.stage(s) / "metrics.jsonl").exists()]
-                if folders:
-                    target = figures / f"{env}_{name}_seed{seed}.png"
-                    plot_metrics(folders, target, title=f"{env} seed {seed}: {', '.join(stages)}")
-                    written.append(target)
+        layout = RunLayout(run_folder(runs, env))
+        for name, stages in (("sac_training_curves", ("task", "adversary")), ("safety_training_curves", ("safety",))):
+            folders = [layout.stage(s) for s in stages if (layout.stage(s) / "metrics.jsonl").exists()]
+            if folders:  # one line per stage and seed
+                target = figures / f"{env}_{name}.png"
+                plot_metrics(folders, target, title=f"{env}: {', '.join(stages)}, seeds 0-{seeds - 1}")
+                written.append(target)
         index.append(f"- {env} figures: `{env}/figures/`")
     out.mkdir(parents=True, exist_ok=True)
     (out / "README.md").write_text("\n".join(index) + "\n")
