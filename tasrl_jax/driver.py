@@ -76,11 +76,10 @@ def stop_requests():
 
 
 def seed_roots(config: Any) -> tuple[jax.Array, jax.Array]:
-    """(train roots (num_seeds, 2), eval roots (num_seeds, 2)). Seed i of a run of num_seeds seeds is
-    the run of seed config.seed + i alone, in every stage: its keys are split from PRNGKey(seed + i)
-    exactly as that run splits them, so `--seeds N` vmaps N one-seed runs into one program.
-    (The driver reads a tasrl_jax.config.Config by its fields only, so the schema can name learners
-    whose stages use this driver.)"""
+    """(train roots (num_seeds, 2), eval roots (num_seeds, 2)). Seed i of a run is the run of seed
+    config.seed + i alone, in every stage: its keys are split from PRNGKey(seed + i) as that run splits
+    them, so `--seeds N` vmaps N one-seed runs into one program. (The driver reads a Config by its
+    fields only, so the schema can name learners whose stages use this driver.)"""
     roots = jnp.stack([jax.random.split(jax.random.PRNGKey(config.seed + i)) for i in range(config.num_seeds)])
     return roots[:, 0], roots[:, 1]
 
@@ -94,8 +93,7 @@ def seed_keys(config: Any, candidates: int = 1) -> tuple[jax.Array, jax.Array]:
 
 def eval_keys(eval_roots: jax.Array, iteration: int, candidates: int = 1) -> jax.Array:
     """The evaluation keys (num_seeds * candidates, 2) at `iteration`, in seed_keys' order."""
-    split = lambda key: jax.random.split(jax.random.fold_in(key, iteration), candidates)  # noqa: E731
-    return jnp.concatenate([split(key) for key in eval_roots])
+    return jnp.concatenate([jax.random.split(jax.random.fold_in(key, iteration), candidates) for key in eval_roots])
 
 
 @dataclasses.dataclass(frozen=True)
