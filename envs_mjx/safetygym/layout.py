@@ -54,7 +54,7 @@ def _draw(key: jax.Array, keepout, shape) -> jax.Array:
 def _attempt(key: jax.Array, keepouts: np.ndarray) -> tuple[jax.Array, jax.Array]:
     """One whole-layout attempt: (xy (N, 2), success)."""
     n = len(keepouts)
-    candidates = _draw(key, jnp.asarray(keepouts)[:, None], (n, TRIES))  # (N, TRIES, 2)
+    candidates = _draw(key, jnp.asarray(keepouts)[:, None, None], (n, TRIES))  # (N, TRIES, 2)
     xy = jnp.zeros((n, 2), jnp.float32)
     ok = jnp.ones((), bool)
     for i in range(n):  # static: the order is the point
