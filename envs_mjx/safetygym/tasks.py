@@ -170,7 +170,16 @@ class CarTask(Env):
         if missing:
             raise ValueError(f"{self.name}: layout lacks {', '.join(missing)}; it needs {', '.join(names)}, "
                              f"{', '.join(self._yaw_names())}" + (", goal_button" if self.task == "button1" else ""))
-        xy = np.stack([np.asarray(layout_[n], np.float64).reshape(-1)[:2] for n in names])
+        for n in names:
+            value = np.asarray(layout_[n])
+            if value.shape not in ((2,), (3,)) or not np.issubdtype(value.dtype, np.number) \
+                    or not np.all(np.isfinite(value)):
+                raise ValueError(f"{self.name}: layout {n} must be a finite (x, y) (or (x, y, z)), got {layout_[n]!r}")
+        for n in self._yaw_names():
+            value = np.asarray(layout_[n])
+            if value.ndim != 0 or not np.issubdtype(value.dtype, np.number) or not np.isfinite(value):
+                raise ValueError(f"{self.name}: layout {n} must be a finite angle in radians, got {layout_[n]!r}")
+        xy = np.stack([np.asarray(layout_[n], np.float64)[:2] for n in names])
         goal_button = 0
         if self.task == "button1":
             goal_button = int(layout_["goal_button"])
