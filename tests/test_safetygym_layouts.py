@@ -30,10 +30,11 @@ def recorded(task: str) -> dict[str, np.ndarray]:
 
 
 def sampled(env: CarTask, seed: int = 0) -> dict[str, np.ndarray]:
-    """LAYOUTS resets of our sampler (one vmapped jit) as {name: (LAYOUTS, 2)}; Button1's `goal` is the
-    goal button's xy, as in the recorded file."""
+    """LAYOUTS resets of our sampler (one jit) as {name: (LAYOUTS, 2)}; Button1's `goal` is the goal button's
+    xy, as in the recorded file. `lax.map`, not `vmap`: a vmapped rejection loop runs every layout for the
+    batch's largest number of whole-layout attempts (Button1: mean 54, max ~440 in 1 000), 8x the work."""
     keys = jax.random.split(jax.random.PRNGKey(seed), LAYOUTS)
-    xy, _, goal_button = jax.jit(jax.vmap(env.sample_reset_layout))(keys)
+    xy, _, goal_button = jax.jit(lambda k: jax.lax.map(env.sample_reset_layout, k))(keys)
     xy, goal_button = np.asarray(xy, np.float64), np.asarray(goal_button)
     out = {n: xy[:, i] for i, n in enumerate(env.placement.names)}
     if env.task == "button1":
