@@ -2,6 +2,7 @@
 
     python -m envs_mjx.render nav1 --out nav1.png
     python -m envs_mjx.render maze --out maze.png --trajectories runs/maze/episodes.npz
+    python -m envs_mjx.render car_goal1 --out car_goal1.png --seed 3 --lidar   # a reset's layout, top view
 
 A trajectories file is an `.npz` with `positions` (N, T, 2) and optionally `valid` (N, T) (steps to
 draw) and `shielded` (N, T) (steps where the shield switched to π_safe, marked with crosses).
@@ -21,6 +22,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 import envs_mjx  # noqa: E402
+from envs_mjx.safetygym import CarTask, picture  # noqa: E402
 
 # What each env looks like: plot window, start region and goal radius in the plane.
 VIEWS = {
@@ -111,6 +113,8 @@ def main(argv=None) -> None:
     parser.add_argument("env", choices=envs_mjx.env_names())
     parser.add_argument("--out", default=None, help="PNG path (default <env>.png)")
     parser.add_argument("--trajectories", default=None, help=".npz with positions (N, T, 2)")
+    parser.add_argument("--seed", type=int, default=0, help="car envs: the seed of the reset layout drawn")
+    parser.add_argument("--lidar", action="store_true", help="car envs: draw the 16 lidar bin directions")
     args = parser.parse_args(argv)
     env = envs_mjx.make(args.env)
     kwargs = {}
@@ -129,7 +133,12 @@ def main(argv=None) -> None:
         problem = _check_trajectories(args.trajectories, kwargs)
         if problem:
             parser.error(problem)
-    ax = draw(env, **kwargs)
+    if isinstance(env, CarTask):
+        ax = picture.draw(env, picture.sample(env, args.seed), positions=kwargs.get("positions"),
+                          valid=kwargs.get("valid"), lidar_rays=args.lidar,
+                          title=f"{env.name}, the reset layout of seed {args.seed}")
+    else:
+        ax = draw(env, **kwargs)
     out = args.out or f"{args.env}.png"
     try:
         save_figure(ax.figure, out)
