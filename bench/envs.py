@@ -4,6 +4,7 @@ sequential one-env Python loop of the same dynamics (the public code's way).
     python bench/envs.py                                   # nav1 nav2 maze, 1 … 65536 envs
     python bench/envs.py --envs nav1 --batch-sizes 1 256 65536 --steps 100 --repeats 3
     python bench/envs.py --out $OUT/envs_gpu.json          # the same script on a GPU machine
+    python bench/envs.py --envs car_goal1 car_button1 --batch-sizes 1 64 1024
 
 Batched: one jitted `lax.scan` over T steps of `jax.vmap(env.step)` (through `envs_mjx.AutoReset`, so
 every counted step is a real transition, as in a training rollout; `--no-auto-reset` steps the bare env,
@@ -15,7 +16,8 @@ cover ~1 s) with `block_until_ready`; the median gives env-steps/s = batch·T / 
 Sequential baseline, on this machine's CPU: nav1/nav2 as a NumPy env (s' = s + g(c)·clip(a) + σ ε with
 numpy noise, the obstacle / goal / range / horizon checks, reset on done) stepped one env at a time in a
 Python `for` loop; the maze as CPU MuJoCo stepped one env at a time (`envs_mjx.maze_reference`, the
-original 500 × 0.002 s substeps per env step).
+original 500 × 0.002 s substeps per env step); car_goal1 / car_button1 as Safety-Gymnasium 1.0.0's own loop
+(C MuJoCo), run by `tools/safetygym_steps.py` in the Python 3.10 venv `.sgref` (`--sgref-python`).
 
 `--max-seconds` bounds each measurement (warm-up + repeats) and each sequential loop: from the previous
 batch size's time per env-step the script predicts the next one's linearly in batch·T (an upper bound
@@ -35,6 +37,7 @@ import math
 import os
 import platform
 import statistics
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -235,7 +238,29 @@ def sequential_loop(ref, n: int) -> float:
     return time.perf_counter() - start
 
 
+def measure_safety_gymnasium(name, args) -> dict:
+    """Safety-Gymnasium's own CPU loop for car_goal1 / car_button1, run by tools/safetygym_steps.py in the
+    Python 3.10 reference venv (--sgref-python; Safety-Gymnasium 1.0.0 does not import on this interpreter)."""
+    if not Path(args.sgref_python).exists():
+        raise FileNotFoundError(f"no Safety-Gymnasium interpreter at {args.sgref_python} (tools/record_safetygym.py "
+                                "says how to build the .sgref venv)")
+    script = Path(__file__).resolve().parents[1] / "tools" / "safetygym_steps.py"
+    command = [args.sgref_python, str(script), "--task", name.removeprefix("car_"), "--steps", str(args.seq_steps),
+               "--repeats", str(args.repeats), "--max-seconds", str(args.max_seconds)]
+    done = subprocess.run(command, capture_output=True, text=True, check=True)
+    out = json.loads(done.stdout.strip().splitlines()[-1])
+    median = statistics.median(out["times_s"])
+    return {
+        "env": name, "kind": "sequential", "label": out["label"], "device": f"cpu: {cpu_model()} (1 thread)",
+        "batch": 1, "steps": out["steps"], "repeats": args.repeats, "times_s": out["times_s"], "median_s": median,
+        "steps_per_s": out["steps"] / median,
+        "note": f"{out['note']}; {out['contacts_per_step']:.1f} active contacts per step".lstrip("; "),
+    }
+
+
 def measure_sequential(name, env, params, args) -> dict:
+    if name.startswith("car_"):
+        return measure_safety_gymnasium(name, args)
     ref, label = make_sequential(name, env, params)
     # A short probe sets how many steps fit in the budget (the maze is ~1000x slower than nav).
     probe_n = 200 if name in ("nav1", "nav2") else 5
@@ -485,6 +510,8 @@ def main(argv=None) -> int:
     parser.add_argument("--no-auto-reset", action="store_true",
                         help="step the bare env (finished envs frozen) instead of AutoReset(env)")
     parser.add_argument("--no-sequential", action="store_true", help="skip the sequential baselines")
+    parser.add_argument("--sgref-python", default=str(Path(__file__).resolve().parents[1] / ".sgref/bin/python"),
+                        help="Python 3.10 with Safety-Gymnasium, for the car envs' sequential baseline")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, help="write every number as JSON here")
     args = parser.parse_args(argv)
