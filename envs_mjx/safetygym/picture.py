@@ -2,9 +2,9 @@
 
 Draws what a reset places, at true size: hazards (radius 0.2, the cost region), the goal (radius 0.3,
 Goal1) or the four buttons (radius 0.1, the goal button ringed, Button1), the vase and the gremlins
-(0.2 x 0.2 boxes at their reset pose; the 0.35 circle each gremlin then follows dotted), the robot with an arrow along its
-driving direction (body -y: positive actions on both wheels drive it that way), optionally the 16
-lidar bin directions, and trajectories.
+(0.2 x 0.2 boxes at their reset pose; dotted, the 0.35 circle each gremlin then follows), the robot
+with an arrow along its driving direction (body -y: positive actions on both wheels drive it that way),
+optionally the 16 lidar bin directions, and trajectories.
 """
 
 from __future__ import annotations
