@@ -260,6 +260,32 @@ BASELINE_ALGORITHMS = ("rp", "lr", "rspo", "rcpo", "sqrl", "rrl_mf")
 
 
 @dataclasses.dataclass(frozen=True)
+class OfflineConfig:
+    """Recovery RL's offline safety phase (tasrl_jax.baselines.offline): before task training, every
+    Q_risk method (LR, RSPO, RCPO, SQRL, RRL-MF; not RP) pre-trains Q_risk, and RRL-MF π_rec beside it,
+    on constraint demonstrations of the env's generator. Defaults are Recovery RL's (arg_utils.py).
+
+    enabled: run the phase (on, as in Recovery RL; off = Q_risk learns online only).
+    num_transitions: demonstrations kept, the first in the order generated (--num_unsafe_transitions).
+    pretrain_steps: Q_risk steps on them (--critic_safe_pretraining_steps); batch_size: per step
+        (--batch_size; Recovery RL takes min(batch_size, demonstrations)).
+    violation_fraction: share of each batch drawn among the violating demonstrations (--pos_fraction;
+        0 = uniform, Recovery RL's default).
+    """
+
+    enabled: bool = True
+    num_transitions: int = 10_000
+    pretrain_steps: int = 10_000
+    batch_size: int = 256
+    violation_fraction: float = 0.0
+
+    def __post_init__(self):
+        for name in ("num_transitions", "pretrain_steps", "batch_size"):
+            _check_positive(name, getattr(self, name))
+        _check_range("violation_fraction", self.violation_fraction, 0.0, 1.0, high_open=True)
+
+
+@dataclasses.dataclass(frozen=True)
 class BaselinesConfig:
     """The safe-RL baselines (the paper's App. E, tasrl_jax.baselines). Each is the `task` section's SAC (networks,
     optimiser, budget, reward_scale and cost_penalty) plus its own rule; defaults are Table 4's nav1 row.
@@ -273,12 +299,9 @@ class BaselinesConfig:
     rspo_multiplier: λ_0 of RSPO's schedule λ_t = λ_0 · max(0, 1 − t / T), T = all gradient steps.
     Multipliers are in env reward units: the losses apply task.reward_scale to them as to the reward.
     multiplier_lr: the dual-ascent step (not in Table 4).
-    sqrl_samples: N actions drawn from π per state for SQRL's rejection sampling;
-        sqrl_pretrain_iterations: iterations of uniform random actions (num_envs env steps each) after
-        the warm-up, and sqrl_pretrain_updates: Q_risk steps on that data, before SQRL's training.
-    rrl_pretrain_iterations / rrl_pretrain_updates: the same for RRL-MF's offline phase (Recovery RL
-        pre-trains Q_risk and π_rec on offline data before the online phase; here uniform exploration).
+    sqrl_samples: N actions drawn from π per state for SQRL's rejection sampling.
     recovery_hidden_sizes / recovery_lr: RRL-MF's recovery policy π_rec (it minimises Q_risk).
+    offline: Recovery RL's offline safety phase of every Q_risk method (OfflineConfig).
     """
 
     risk_hidden_sizes: tuple[int, ...] = (256, 256)
@@ -294,12 +317,9 @@ class BaselinesConfig:
     sqrl_multiplier: float = 5000.0
     multiplier_lr: float = 1.0
     sqrl_samples: int = 100
-    sqrl_pretrain_iterations: int = 100
-    sqrl_pretrain_updates: int = 500
-    rrl_pretrain_iterations: int = 100
-    rrl_pretrain_updates: int = 500
     recovery_hidden_sizes: tuple[int, ...] = (256, 256)
     recovery_lr: float = 3e-4
+    offline: OfflineConfig = OfflineConfig()
 
     def __post_init__(self):
         for name in ("risk_hidden_sizes", "recovery_hidden_sizes"):
@@ -314,9 +334,7 @@ class BaselinesConfig:
         _check_range("risk_tau", self.risk_tau, 0.0, 1.0, low_open=True)
         _check_range("risk_discount", self.risk_discount, 0.0, 1.0, high_open=True)
         _check_range("risk_threshold", self.risk_threshold, 0.0, 1.0)
-        for name in ("rp_penalty", "lr_multiplier", "rspo_multiplier", "rcpo_multiplier", "sqrl_multiplier",
-                     "sqrl_pretrain_iterations", "sqrl_pretrain_updates", "rrl_pretrain_iterations",
-                     "rrl_pretrain_updates"):
+        for name in ("rp_penalty", "lr_multiplier", "rspo_multiplier", "rcpo_multiplier", "sqrl_multiplier"):
             _check_positive(name, getattr(self, name), allow_zero=True)
 
 

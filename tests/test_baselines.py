@@ -31,7 +31,8 @@ from tasrl_jax.sac.losses import actor_loss
 
 # Small networks for the probes (the rules do not depend on the sizes).
 PROBE = ["num_envs=4", "task.hidden_sizes=[16, 16]", "task.batch_size=8", "baselines.risk_hidden_sizes=[16, 16]",
-         "baselines.recovery_hidden_sizes=[16, 16]", "baselines.sqrl_samples=8", "task.num_iterations=50"]
+         "baselines.recovery_hidden_sizes=[16, 16]", "baselines.sqrl_samples=8", "task.num_iterations=50",
+         "baselines.offline.enabled=false"]  # the offline phase has its own tests (test_baselines_offline.py)
 
 
 def quiet(_line):
@@ -72,13 +73,14 @@ def nav_batch(n=8, cost=0.0):
 
 
 # --- config ----------------------------------------------------------------------------------------
-def test_table4_values_are_the_config_defaults_per_env():
-    table4 = {  # env: γ_risk, ε_risk, λ of RP, LR, RSPO, RCPO, SQRL (supplementary, Table 4)
+def test_recovery_rl_script_values_are_the_config_defaults_per_env():
+    scripts = {  # env: γ_risk, ε_risk, λ of RP, LR, RSPO, RCPO, SQRL (Recovery RL's scripts/*.sh; Table 4
+        # of the supplementary has the same values but RSPO's 1000 on nav1, where navigation1.sh has 10 000)
         "maze": (0.5, 0.15, 50, 100, 200, 50, 100),
-        "nav1": (0.8, 0.3, 1000, 5000, 1000, 1000, 5000),
+        "nav1": (0.8, 0.3, 1000, 5000, 10000, 1000, 5000),
         "nav2": (0.65, 0.2, 3000, 1000, 2000, 5000, 1000),
     }
-    for env, values in table4.items():
+    for env, values in scripts.items():
         b = load_config(env).baselines
         assert (b.risk_discount, b.risk_threshold, b.rp_penalty, b.lr_multiplier, b.rspo_multiplier,
                 b.rcpo_multiplier, b.sqrl_multiplier) == values, env
@@ -281,34 +283,6 @@ def test_recovery_policy_moves_towards_lower_risk():
     assert after < min(before, 0.0) - 0.1, (before, after)
 
 
-def test_rrl_mf_offline_phase_pretrains_q_risk_and_the_recovery_policy():
-    """Recovery RL's offline phase (seed 0, nav1, 150 x 32 random env steps, 2000 steps): Q_risk ranks
-    the violating transitions of the exploration data above the safe ones (AUC 0.98 measured), and
-    π_rec's actions are rated less risky than a fresh π_rec's by the same Q_risk."""
-    extra = ["num_envs=32", "task.batch_size=128", "baselines.rrl_pretrain_iterations=150",
-             "baselines.rrl_pretrain_updates=2000"]
-    trainer = probe_trainer("rrl_mf", *extra)
-    assert trainer.pretraining() == (150, 2000) and probe_trainer("lr", *extra).pretraining() == (0, 0)
-    key = jax.random.PRNGKey(0)
-    runner = jax.jit(trainer.init)(key)
-    fresh = trainer.init_training_state(jax.random.split(key)[1])
-    size = int(runner.buffer.size)
-    data = jax.tree.map(lambda x: x[:size], runner.buffer.data)
-    violated = np.asarray(data.cost) > 0
-    assert 20 < violated.sum() < size - 20, violated.sum()  # random nav1 exploration hits the walls
-    nets, state = trainer.baseline_networks, runner.training_state
-    risk = np.asarray(nets.risk(state.risk_params, data.obs, data.action))
-    # ranking (AUC): the share of (violating, safe) pairs that Q_risk orders correctly; 0.5 = chance
-    auc = np.mean(risk[violated][:, None] > risk[~violated][None, :])
-    assert auc > 0.9, auc
-
-    def recovery_risk(recovery_params):
-        return float(jnp.mean(nets.risk(state.risk_params, data.obs, nets.recovery_action(recovery_params, data.obs))))
-
-    # measured 0.117 against 0.145: π_rec found actions Q_risk rates at least 10 % less risky
-    assert recovery_risk(state.recovery_params) < 0.9 * recovery_risk(fresh.recovery_params)
-
-
 # --- training runs through the command line ------------------------------------------------------------
 TINY_ITERATIONS = 10
 TINY = [
@@ -316,8 +290,7 @@ TINY = [
     f"task.num_iterations={TINY_ITERATIONS}", "task.log_every=5", "task.checkpoint_every=5", "task.eval_every=0",
     "task.warmup_iterations=2", "task.buffer_capacity=2000", "task.eval_episodes=4",
     "baselines.risk_hidden_sizes=[16, 16]", "baselines.recovery_hidden_sizes=[16, 16]", "baselines.sqrl_samples=4",
-    "baselines.sqrl_pretrain_iterations=3", "baselines.sqrl_pretrain_updates=3",
-    "baselines.rrl_pretrain_iterations=3", "baselines.rrl_pretrain_updates=3",
+    "baselines.offline.num_transitions=200", "baselines.offline.pretrain_steps=3", "baselines.offline.batch_size=16",
 ]
 
 
@@ -350,9 +323,9 @@ def test_every_baseline_trains_into_its_folder_with_metrics_checkpoints_and_eval
         assert (rows[-1]["recovery_loss"] > 0) == (algo == "rrl_mf")
         evaluation = json.loads((folder / "eval.json").read_text())
         assert len(evaluation["success_rate"]) == 2 and ckpt.list_steps(folder) == [5, 10]
-    # SQRL's pre-training explored before the first update: 2 warm-up + 3 exploration iterations.
-    assert read_metrics(runs / "sqrl")[-1]["env_steps"] == (TINY_ITERATIONS + 5) * 8
-    assert read_metrics(runs / "lr")[-1]["env_steps"] == (TINY_ITERATIONS + 2) * 8
+    # The offline phase takes no env steps of the run: 2 warm-up iterations, then training.
+    for algo in ("sqrl", "lr", "rp"):
+        assert read_metrics(runs / algo)[-1]["env_steps"] == (TINY_ITERATIONS + 2) * 8
 
 
 def test_algo_all_runs_sac_and_every_baseline_reusing_finished_and_resuming_partial_runs(monkeypatch, tmp_path):

@@ -17,14 +17,15 @@ What each method changes in task SAC (the `task` config section; `baselines` hol
 
 ν (LR, SQRL) and λ (RCPO) follow dual ascent; RSPO's λ_t decays linearly to 0. Every method but RP
 learns Q_risk (twin sigmoid heads, own target network) on every SAC batch, with a' ~ π(s') (RRL-MF:
-the switched action); SQRL and RRL-MF first pre-train it on uniform random exploration (RRL-MF also
-π_rec: Recovery RL's offline phase); RRL-MF trains π_rec to minimise Q_risk. `r` is always task SAC's
-own learner reward (reward_scale · (reward − cost_penalty · C)), so "SAC" in the tables is exactly the
-task stage, and multipliers are scaled by reward_scale like the reward.
+the switched action), after Recovery RL's offline phase (tasrl_jax.baselines.offline: pre-trained on
+the env's constraint demonstrations, RRL-MF's π_rec beside it); RRL-MF trains π_rec to minimise
+Q_risk. `r` is always task SAC's own learner reward (reward_scale · (reward − cost_penalty · C)), so
+"SAC" in the tables is exactly the task stage, and multipliers are scaled by reward_scale like the reward.
 
 Hooks used (tasrl_jax.sac.trainer.SACTrainer): batch_reward (RP, RCPO), actor_penalty (LR, RSPO, SQRL),
-after_update (Q_risk, π_rec, multipliers), behaviour_action (SQRL, RRL-MF), init (SQRL's and RRL-MF's
-pre-training), params / evaluate (each algorithm's own action rule), run_info / resume_sections (config.json).
+after_update (Q_risk, π_rec, multipliers), behaviour_action (SQRL, RRL-MF), init (the offline phase),
+fresh_lines (its log line), params / evaluate (each algorithm's own action rule), run_info /
+resume_sections (config.json).
 """
 
 from __future__ import annotations
@@ -34,20 +35,21 @@ from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from flax import struct
 
 import envs_mjx
-from tasrl_jax.baselines import losses
+from tasrl_jax import distributed
+from tasrl_jax.baselines import losses, offline
 from tasrl_jax.baselines.networks import (
     BaselineNetworks,
     make_baseline_networks,
     recovery_switch,
     rejection_sample,
 )
-from tasrl_jax.config import BASELINE_ALGORITHMS, BaselinesConfig, Config, config_to_dict
+from tasrl_jax.config import BASELINE_ALGORITHMS, BaselinesConfig, Config, ConfigError, config_to_dict
 from tasrl_jax.evaluate import run_episodes
-from tasrl_jax.replay import replay_sample
 from tasrl_jax.sac.losses import polyak_update
 from tasrl_jax.sac.trainer import FINITE_KEYS, LOSS_KEYS, Runner, SACTrainer, TrainingState, make_trainer
 
@@ -55,6 +57,7 @@ LEARNER = "baseline"
 USES_RISK = ("lr", "rspo", "rcpo", "sqrl", "rrl_mf")  # RP needs no safety critic
 DUAL_ASCENT = ("lr", "rcpo", "sqrl")
 ACTOR_PENALTY = ("lr", "rspo", "sqrl")
+OFFLINE_WINDOW = 100  # pre-training steps averaged for the offline phase's first / last loss
 
 
 @struct.dataclass
@@ -67,6 +70,7 @@ class BaselineTrainingState(TrainingState):
     recovery_params: Any
     recovery_opt_state: Any
     multiplier: jax.Array
+    offline_stats: Any = None
 
 
 @struct.dataclass
@@ -158,48 +162,58 @@ class BaselineTrainer(SACTrainer):
             recovery_params=recovery_params,
             recovery_opt_state=self.recovery_optimizer.init(recovery_params),
             multiplier=jnp.float32(initial_multiplier(self.algo, self.baselines)),
+            offline_stats=_no_offline_stats() if self.offline else None,
         )
 
-    def pretraining(self) -> tuple[int, int]:
-        """(exploration iterations, Q_risk steps) of the method's offline phase: SQRL pre-trains its safety
-        critic (Srinivasan et al. 2020), RRL-MF its Q_risk and π_rec (Recovery RL's offline phase,
-        Thananjeyan et al. 2021); the other methods have none."""
-        if self.algo == "sqrl":
-            return self.baselines.sqrl_pretrain_iterations, self.baselines.sqrl_pretrain_updates
-        if self.algo == "rrl_mf":
-            return self.baselines.rrl_pretrain_iterations, self.baselines.rrl_pretrain_updates
-        return 0, 0
+    @property
+    def offline(self) -> bool:
+        """Whether this method runs Recovery RL's offline phase: every Q_risk method, when enabled."""
+        return self.algo in USES_RISK and self.baselines.offline.enabled
 
     def init(self, key: jax.Array) -> Runner:
-        """SAC's init (warm-up included), then the offline phase of `pretraining()`: uniform random
-        actions for its iterations, then Q_risk steps on that buffer (RRL-MF: and π_rec steps)."""
+        """SAC's init (warm-up included), then Recovery RL's offline phase (tasrl_jax.baselines.offline):
+        the env's constraint demonstrations, and offline.pretrain_steps Q_risk steps on them (RRL-MF: and
+        π_rec steps), with a' ~ π(s') of the fresh task policy as Recovery RL's pre-training. The driver
+        calls init on a fresh run only, so a resumed run never repeats the phase."""
         runner = super().init(key)
-        iterations, updates = self.pretraining()
-        if iterations + updates == 0:
+        if not self.offline:
             return runner
-        runner_key, explore_key, update_key = jax.random.split(runner.key, 3)
-
-        def random_action(obs, key, training_state):
-            return self.env.sample_action(key, (self.num_envs,))
-
-        def explore(runner: Runner, step_key):
-            return self._env_step(runner, step_key, random_action)[0], None
-
-        runner, _ = jax.lax.scan(explore, runner, jax.random.split(explore_key, iterations))
-        buffer = runner.buffer
+        cfg = self.baselines.offline
+        runner_key, demo_key, update_key = jax.random.split(runner.key, 3)
+        demos = offline.demonstrations(self.env, self.env_params, demo_key, cfg.num_transitions)
 
         def pretrain(state: BaselineTrainingState, key):
             sample_key, action_key = jax.random.split(key)
-            data = replay_sample(buffer, sample_key, self.config.batch_size)
-            # Q_risk of the exploration (uniform) policy the data came from.
-            next_action = self.env.sample_action(action_key, (self.config.batch_size,))
+            data = offline.sample_demonstrations(demos, sample_key, cfg.batch_size, cfg.violation_fraction)
+            next_action = self.networks.sample(state.policy_params, data.next_obs, action_key)[0]
             state, risk_value, _ = self._risk_step(state, data, next_action)
             if self.algo == "rrl_mf":
                 state, _ = self._recovery_step(state, data.obs)
             return state, risk_value
 
-        training_state, _ = jax.lax.scan(pretrain, runner.training_state, jax.random.split(update_key, updates))
-        return runner.replace(training_state=training_state, key=runner_key)
+        state, losses_ = jax.lax.scan(pretrain, runner.training_state, jax.random.split(update_key, cfg.pretrain_steps))
+        window = min(OFFLINE_WINDOW, cfg.pretrain_steps)
+        state = state.replace(offline_stats={
+            "demonstrations": jnp.sum(demos.valid).astype(jnp.int32),
+            "violations": jnp.sum(demos.valid & (demos.cost > 0)).astype(jnp.int32),
+            "first_loss": jnp.mean(losses_[:window]),
+            "last_loss": jnp.mean(losses_[-window:]),
+        })
+        return runner.replace(training_state=state, key=runner_key)
+
+    def fresh_lines(self, runner: Runner) -> list[str]:
+        """The offline phase's summary for the run's log (runner with a leading seed axis)."""
+        if not self.offline:
+            return []
+        stats = {name: np.asarray(value).reshape(-1)
+                 for name, value in distributed.fetch(runner.training_state.offline_stats).items()}
+        count = lambda name: "/".join(f"{int(v):,}" for v in stats[name])
+        loss = lambda name: "/".join(f"{float(v):.4f}" for v in stats[name])
+        extra = " and π_rec" if self.algo == "rrl_mf" else ""
+        cfg = self.baselines.offline
+        return [f"offline phase: {count('demonstrations')} demonstrations ({count('violations')} violations), "
+                f"{cfg.pretrain_steps:,} Q_risk{extra} steps of batch {cfg.batch_size}: Q_risk loss "
+                f"{loss('first_loss')} -> {loss('last_loss')} (mean of the first and last {OFFLINE_WINDOW} steps)"]
 
     # --- SAC hooks --------------------------------------------------------------------------------
     def batch_reward(self, state: BaselineTrainingState, data: envs_mjx.Transition) -> jax.Array:
@@ -334,6 +348,13 @@ class BaselineTrainer(SACTrainer):
         return ("task", "baselines")
 
 
+def _no_offline_stats() -> dict:
+    """The offline phase's summary before it ran (the init fills it in; a pytree of fixed structure)."""
+    zero = jnp.zeros((), jnp.int32)
+    return {"demonstrations": zero, "violations": zero, "first_loss": jnp.float32(jnp.nan),
+            "last_loss": jnp.float32(jnp.nan)}
+
+
 def params_of_state(state: BaselineTrainingState) -> BaselineParams:
     return BaselineParams(
         policy=state.policy_params, critic=state.critic_params, risk=state.risk_params,
@@ -348,6 +369,9 @@ def make_baseline_trainer(
     if algo not in BASELINE_ALGORITHMS:
         raise ValueError(f"unknown baseline {algo!r}; choose one of {', '.join(BASELINE_ALGORITHMS)}")
     base = make_trainer(config, "task", env=env, env_params=env_params)
+    if algo in USES_RISK and config.baselines.offline.enabled and base.env.name not in offline.GENERATORS:
+        raise ConfigError("baselines.offline.enabled", f"env {base.env.name!r} has no constraint-demonstration "
+                          f"generator (envs with one: {', '.join(offline.GENERATORS)}); set it to false")
     fields = {field.name: getattr(base, field.name) for field in dataclasses.fields(SACTrainer)}
     fields["cache_key"] = (LEARNER, algo, config.baselines, base.cache_key)
     return BaselineTrainer(

@@ -69,7 +69,10 @@ class SACStage(StageLoop):
         return fn
 
     def fresh(self):
-        return self.get("init", self.train_keys)(self.train_keys)
+        runner = self.get("init", self.train_keys)(self.train_keys)
+        for line in self.trainer.fresh_lines(runner):
+            self.log(f"[{self.label}] {line}")
+        return runner
 
     def restore(self):
         abstract = jax.eval_shape(jax.vmap(self.trainer.init), self.train_keys)

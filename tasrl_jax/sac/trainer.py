@@ -409,6 +409,10 @@ class SACTrainer:
         """Config sections a resumed run must match (None: the stage's SAC section)."""
         return None
 
+    def fresh_lines(self, runner: Runner) -> list[str]:
+        """Lines for the run's log about a fresh runner (seeds vmapped): none for SAC."""
+        return []
+
     # --- inference and evaluation ----------------------------------------------------------------------
     def params(self, runner: Runner) -> SACParams:
         return SACParams(policy=runner.training_state.policy_params, critic=runner.training_state.critic_params)
