@@ -128,7 +128,9 @@ baselines:           # RP, LR, RSPO, RCPO, SQRL, RRL-MF (tasrl_jax/baselines): e
   risk_hidden_sizes: [256, 256]   # Table 4: Q_risk 2 x 256, sigmoid output (fixed in the code)
   risk_activation: relu
   risk_lr: 3.0e-4                 # not in Table 4: Recovery RL's critic step (as our SAC critics)
-  risk_tau: 0.005                 # as SAC's tau (public config)
+  # Changed from SAC's 0.005 (not in Table 4, whose values the paper takes from Recovery RL): Recovery RL's
+  # --tau_safe, 0.0002 (arg_utils.py:123-127; none of its scripts sets it).
+  risk_tau: 0.0002
   risk_discount: 0.65            # Table 4: gamma_risk
   risk_threshold: 0.2           # Table 4: epsilon_risk
   # Multipliers in env reward units (the losses scale them by task.reward_scale like the reward).
@@ -143,14 +145,19 @@ baselines:           # RP, LR, RSPO, RCPO, SQRL, RRL-MF (tasrl_jax/baselines): e
   # the run's 1000 x 4 = 4000 gradient steps at a constraint gap |E[Q_risk] - eps| of 0.3.
   multiplier_lr: 2.0
   sqrl_samples: 100               # N actions of pi per state for the rejection sampling (our choice)
-  # SQRL's pre-training on exploration data (the paper gives no size): uniform random actions for
-  # 100 iterations (12 800 env steps: whole random episodes, most of which end in a wall), then
-  # 500 Q_risk steps on the buffer before SAC starts.
-  sqrl_pretrain_iterations: 100
-  sqrl_pretrain_updates: 500
-  # RRL-MF's offline phase (Recovery RL pre-trains Q_risk and π_rec on offline data; the paper gives no
-  # size): the same exploration and number of steps as SQRL's, π_rec stepping beside Q_risk.
-  rrl_pretrain_iterations: 100
-  rrl_pretrain_updates: 500
   recovery_hidden_sizes: [256, 256]   # RRL-MF's recovery policy (not in Table 4; as Q_risk)
   recovery_lr: 3.0e-4
+  # Recovery RL's offline phase (tasrl_jax/baselines/offline.py; not in Table 4, which the paper takes from
+  # Recovery RL): 20 000 constraint demonstrations of env/navigation2.py's get_offline_data
+  # (scripts/navigation2.sh:7, --num_unsafe_transitions 20000), 10 000 Q_risk steps of batch 256 on them
+  # (arg_utils.py:137-140, --critic_safe_pretraining_steps; :77-80, --batch_size), for every Q_risk method.
+  offline:
+    enabled: true
+    num_transitions: 20000
+    pretrain_steps: 10000
+    batch_size: 256
+    violation_fraction: 0.0      # --pos_fraction unset (arg_utils.py:110-114): uniform batches
+  # Recovery RL's dual updates differ and are not reproduced: it steps log(nu) of LR / SQRL and log(lambda)
+  # of RCPO with Adam at 0.1 x lr = 3e-5 (recovery_rl/sac.py:58-70, 255-271); ours is the projected ascent
+  # above. Its budget (400 single-env episodes, scripts/navigation2.sh:7, --num_eps 400) is not ours either: the baselines train
+  # with the task section's vectorised budget, as SAC does.
