@@ -142,13 +142,13 @@ def test_the_trainers_multiplier_rises_when_q_risk_exceeds_epsilon_and_falls_oth
 def test_rspo_schedule_decays_linearly_to_zero():
     values = [float(losses.rspo_multiplier(1000.0, t, 200)) for t in (0, 50, 100, 200, 300)]
     np.testing.assert_allclose(values, [1000.0, 750.0, 500.0, 0.0, 0.0], rtol=1e-6)
-    trainer = probe_trainer("rspo")  # nav1: λ_0 1000; 50 iterations x 4 updates: T = 200
+    trainer = probe_trainer("rspo")  # nav1: λ_0 10 000 (navigation1.sh); 50 iterations x 4 updates: T = 200
     assert trainer.total_updates == 200
     state = trainer.init_training_state(jax.random.PRNGKey(0))
-    assert float(state.multiplier) == 1000.0
+    assert float(state.multiplier) == 10000.0
     new, _ = trainer.after_update(state, state.replace(gradient_steps=jnp.int32(10)), nav_batch(),
                                   jax.random.PRNGKey(0))
-    np.testing.assert_allclose(float(new.multiplier), 950.0, rtol=1e-6)
+    np.testing.assert_allclose(float(new.multiplier), 9500.0, rtol=1e-6)
 
 
 def test_rp_reward_and_rcpo_critic_penalty():
