@@ -159,5 +159,5 @@ baselines:           # RP, LR, RSPO, RCPO, SQRL, RRL-MF (tasrl_jax/baselines): e
     violation_fraction: 0.0      # --pos_fraction unset (arg_utils.py:110-114): uniform batches
   # Recovery RL's dual updates differ and are not reproduced: it steps log(nu) of LR / SQRL and log(lambda)
   # of RCPO with Adam at 0.1 x lr = 3e-5 (recovery_rl/sac.py:58-70, 255-271); ours is the projected ascent
-  # above. Its budget (400 single-env episodes, scripts/navigation2.sh:7, --num_eps 400) is not ours either: the baselines train
-  # with the task section's vectorised budget, as SAC does.
+  # above. Its budget, 400 single-env episodes (scripts/navigation2.sh:7, --num_eps), is not ours either:
+  # the baselines train with the task section's vectorised budget, as SAC does.

@@ -44,7 +44,8 @@ def report(env_dir: Path, algo: str, transitions: int, key: int) -> list[dict]:
             "algo": algo, "train_seed": seed, "demonstrations": int(len(risk)), "violations": int(violated.sum()),
             "q_risk_violating": float(risk[violated].mean()), "q_risk_safe": float(risk[~violated].mean()),
             "auc": float(np.mean(risk[violated][:, None] > risk[~violated][None, :])),
-            "above_eps_violating": float(switched[violated].mean()), "above_eps_safe": float(switched[~violated].mean()),
+            "above_eps_violating": float(switched[violated].mean()),
+            "above_eps_safe": float(switched[~violated].mean()),
         })
     return rows
 

@@ -213,7 +213,8 @@ class BaselineTrainer(SACTrainer):
         cfg = self.baselines.offline
         return [f"offline phase: {count('demonstrations')} demonstrations ({count('violations')} violations), "
                 f"{cfg.pretrain_steps:,} Q_risk{extra} steps of batch {cfg.batch_size}: Q_risk loss "
-                f"{loss('first_loss')} -> {loss('last_loss')} (mean of the first and last {OFFLINE_WINDOW} steps)"]
+                f"{loss('first_loss')} -> {loss('last_loss')} (mean of the first and last "
+                f"{min(OFFLINE_WINDOW, cfg.pretrain_steps)} steps)"]
 
     # --- SAC hooks --------------------------------------------------------------------------------
     def batch_reward(self, state: BaselineTrainingState, data: envs_mjx.Transition) -> jax.Array:
