@@ -12,19 +12,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 import jax
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-import envs_mjx  # noqa: E402
-from tasrl_jax.agents import load_agent, trained_seeds  # noqa: E402
-from tasrl_jax.baselines import make_baseline_networks, offline  # noqa: E402
-from tasrl_jax.runs import load_run_config  # noqa: E402
-from tasrl_jax.sac.trainer import make_trainer  # noqa: E402
+import envs_mjx
+from tasrl_jax.agents import load_agent, trained_seeds
+from tasrl_jax.baselines import make_baseline_networks, offline
+from tasrl_jax.runs import load_run_config
+from tasrl_jax.sac.trainer import make_trainer
 
 
 def report(env_dir: Path, algo: str, transitions: int, key: int) -> list[dict]:
