@@ -186,3 +186,24 @@ def test_the_offline_phase_runs_on_a_fresh_run_only(tmp_path):
     final = ckpt.restore_checkpoint(tmp_path, target)["state"].training_state.offline_stats
     assert jax.tree.map(lambda a, b: bool(np.array_equal(a, b)), saved, final) == {k: True for k in saved}
     assert [row["iteration"] for row in read_metrics(tmp_path)] == [4, 8]
+
+
+def test_online_q_risk_batches_keep_the_demonstrations_at_their_share_of_all_transitions():
+    """Recovery RL's Q_risk replay holds the demonstrations and every online transition: a row of the
+    online batch is a demonstration with probability demonstrations / (demonstrations + env steps so far)."""
+    config = load_config("nav1", ["num_envs=4", "task.hidden_sizes=[8]", "task.batch_size=8",
+                                  "task.updates_per_iteration=2", "task.buffer_capacity=1000",
+                                  "baselines.risk_hidden_sizes=[8]", "baselines.recovery_hidden_sizes=[8]",
+                                  "baselines.offline.num_transitions=500"])
+    trainer = make_baseline_trainer(config, "rrl_mf")
+    state = trainer.init_training_state(jax.random.PRNGKey(0))
+    demos = state.demonstrations._replace(obs=jnp.full((500, 2), 99.0), valid=jnp.arange(500) < 300)
+    data = jax.tree.map(lambda x: jnp.zeros((20_000,) + x.shape[1:], x.dtype), demos)
+    for steps, online in ((0, 4 * trainer.warmup_iterations), (400, 4 * (trainer.warmup_iterations + 200)),
+                          (10_000, 1000)):  # the replay's capacity caps the online count
+        mixed = trainer._risk_batch(state.replace(demonstrations=demos, gradient_steps=jnp.int32(steps)), data,
+                                    jax.random.PRNGKey(steps))
+        share = float(np.mean(np.asarray(mixed.obs[:, 0]) == 99.0))
+        np.testing.assert_allclose(share, 300 / (300 + online), atol=0.01, err_msg=str(steps))
+    assert make_baseline_trainer(load_config("nav1", ["baselines.offline.enabled=false"]), "lr")._risk_batch(
+        state, data, jax.random.PRNGKey(0)) is data

@@ -8,7 +8,8 @@ and its settings from it) collects `--num_unsafe_transitions` transitions with e
 `get_offline_data` before any task training, keeps the first that many in the order generated
 (recovery_rl/experiment.py, `pretrain_critic_recovery`), and takes `--critic_safe_pretraining_steps`
 Q_risk steps on them (with π_rec beside it for RRL-MF) for LR, RSPO, SQRL, RCPO and Recovery RL, not
-for RP or plain SAC (experiment.py, `run`). The generators below are written from that code's
+for RP or plain SAC (experiment.py, `run`); the demonstrations stay in Q_risk's replay for the whole run
+(BaselineTrainer._risk_batch mixes them into the online batches). The generators below are written from that code's
 description, on our MJX envs:
 
 - nav1 (env/navigation1.py, `get_offline_data`): num // 10 walks of at most 10 steps, started uniformly

@@ -18,8 +18,8 @@ What each method changes in task SAC (the `task` config section; `baselines` hol
 ν (LR, SQRL) and λ (RCPO) follow dual ascent; RSPO's λ_t decays linearly to 0. Every method but RP
 learns Q_risk (twin sigmoid heads, own target network) on every SAC batch, with a' ~ π(s') (RRL-MF:
 the switched action), after Recovery RL's offline phase (tasrl_jax.baselines.offline: pre-trained on
-the env's constraint demonstrations, RRL-MF's π_rec beside it); RRL-MF trains π_rec to minimise
-Q_risk. `r` is always task SAC's own learner reward (reward_scale · (reward − cost_penalty · C)), so
+the env's constraint demonstrations, RRL-MF's π_rec beside it), which stay in Q_risk's batches at their
+share of all transitions; RRL-MF trains π_rec to minimise Q_risk. `r` is always task SAC's own learner reward (reward_scale · (reward − cost_penalty · C)), so
 "SAC" in the tables is exactly the task stage, and multipliers are scaled by reward_scale like the reward.
 
 Hooks used (tasrl_jax.sac.trainer.SACTrainer): batch_reward (RP, RCPO), actor_penalty (LR, RSPO, SQRL),
@@ -71,6 +71,7 @@ class BaselineTrainingState(TrainingState):
     recovery_opt_state: Any
     multiplier: jax.Array
     offline_stats: Any = None
+    demonstrations: Any = None  # the offline phase's (envs_mjx.Transition, rows = offline.num_transitions)
 
 
 @struct.dataclass
@@ -163,6 +164,9 @@ class BaselineTrainer(SACTrainer):
             recovery_opt_state=self.recovery_optimizer.init(recovery_params),
             multiplier=jnp.float32(initial_multiplier(self.algo, self.baselines)),
             offline_stats=_no_offline_stats() if self.offline else None,
+            demonstrations=jax.tree.map(lambda x: jnp.zeros((self.baselines.offline.num_transitions,) + x.shape,
+                                                            x.dtype), self.dummy_transition())
+            if self.offline else None,
         )
 
     @property
@@ -193,7 +197,7 @@ class BaselineTrainer(SACTrainer):
 
         state, losses_ = jax.lax.scan(pretrain, runner.training_state, jax.random.split(update_key, cfg.pretrain_steps))
         window = min(OFFLINE_WINDOW, cfg.pretrain_steps)
-        state = state.replace(offline_stats={
+        state = state.replace(demonstrations=demos, offline_stats={
             "demonstrations": jnp.sum(demos.valid).astype(jnp.int32),
             "violations": jnp.sum(demos.valid & (demos.cost > 0)).astype(jnp.int32),
             "first_loss": jnp.mean(losses_[:window]),
@@ -244,12 +248,13 @@ class BaselineTrainer(SACTrainer):
         if self.algo not in USES_RISK:
             return state, metrics
         next_key, policy_key = jax.random.split(jax.random.fold_in(key, 1))
-        next_action = self._acting_action(state, data.next_obs, next_key, target=True)
-        state, risk_value, risk_mean = self._risk_step(state, data, next_action)
+        risk_data = self._risk_batch(state, data, jax.random.fold_in(key, 2))
+        next_action = self._acting_action(state, risk_data.next_obs, next_key, target=True)
+        state, risk_value, risk_mean = self._risk_step(state, risk_data, next_action)
         metrics.update(risk_loss=risk_value, risk_mean=risk_mean)
 
         if self.algo == "rrl_mf":
-            state, metrics["recovery_loss"] = self._recovery_step(state, data.obs)
+            state, metrics["recovery_loss"] = self._recovery_step(state, risk_data.obs)
 
         if self.algo in DUAL_ASCENT:
             action = self.networks.sample(state.policy_params, data.obs, policy_key)[0]
@@ -290,6 +295,22 @@ class BaselineTrainer(SACTrainer):
         risk = self.baseline_networks.risk(risk_params, obs, action)
         recovery = self.baseline_networks.recovery_action(state.recovery_params, obs)
         return recovery_switch(risk, action, recovery, self.baselines.risk_threshold)[0]
+
+    def _risk_batch(self, state: BaselineTrainingState, data, key):
+        """Q_risk's (and π_rec's) online batch: SAC's, each row replaced by a demonstration with the
+        demonstrations' share of all transitions so far (SAC's replay holds num_envs per iteration, up to
+        its capacity). Recovery RL keeps its demonstrations in Q_risk's one replay for the whole run
+        (experiment.py: pretrain_critic_recovery pushes them, the online updates sample it uniformly)."""
+        if not self.offline:
+            return data
+        demos, rows = state.demonstrations, data.obs.shape[0]
+        count = jnp.sum(demos.valid).astype(jnp.float32)
+        iterations = self.warmup_iterations + state.gradient_steps // max(1, self.config.updates_per_iteration)
+        online = jnp.minimum(self.num_envs * iterations, self.config.buffer_capacity).astype(jnp.float32)
+        pick_key, sample_key = jax.random.split(key)
+        use = jax.random.bernoulli(pick_key, count / (count + online), (rows,))
+        demo = offline.sample_demonstrations(demos, sample_key, rows)
+        return jax.tree.map(lambda d, x: jnp.where(use.reshape((rows,) + (1,) * (x.ndim - 1)), d, x), demo, data)
 
     def _recovery_step(self, state: BaselineTrainingState, obs):
         """One Adam step of π_rec towards lower Q_risk at obs; (state, loss)."""
