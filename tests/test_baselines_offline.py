@@ -185,7 +185,9 @@ def test_the_offline_phase_runs_on_a_fresh_run_only(tmp_path):
     assert any("resumed from" in line for line in second) and not any("offline phase" in line for line in second)
     final = ckpt.restore_checkpoint(tmp_path, target)["state"].training_state.offline_stats
     assert jax.tree.map(lambda a, b: bool(np.array_equal(a, b)), saved, final) == {k: True for k in saved}
-    assert [row["iteration"] for row in read_metrics(tmp_path)] == [4, 8]
+    rows = read_metrics(tmp_path)
+    assert [row["iteration"] for row in rows] == [4, 8]
+    assert rows[-1]["env_steps"] == (8 + 2) * 8  # the phase takes no env steps: 2 warm-up iterations, then 8
 
 
 def test_online_q_risk_batches_keep_the_demonstrations_at_their_share_of_all_transitions():
