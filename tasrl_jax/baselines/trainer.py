@@ -19,8 +19,9 @@ What each method changes in task SAC (the `task` config section; `baselines` hol
 learns Q_risk (twin sigmoid heads, own target network) on every SAC batch, with a' ~ π(s') (RRL-MF:
 the switched action), after Recovery RL's offline phase (tasrl_jax.baselines.offline: pre-trained on
 the env's constraint demonstrations, RRL-MF's π_rec beside it), which stay in Q_risk's batches at their
-share of all transitions; RRL-MF trains π_rec to minimise Q_risk. `r` is always task SAC's own learner reward (reward_scale · (reward − cost_penalty · C)), so
-"SAC" in the tables is exactly the task stage, and multipliers are scaled by reward_scale like the reward.
+share of all transitions; RRL-MF trains π_rec to minimise Q_risk. `r` is always task SAC's own learner
+reward (reward_scale · (reward − cost_penalty · C)), so "SAC" in the tables is exactly the task stage,
+and multipliers are scaled by reward_scale like the reward.
 
 Hooks used (tasrl_jax.sac.trainer.SACTrainer): batch_reward (RP, RCPO), actor_penalty (LR, RSPO, SQRL),
 after_update (Q_risk, π_rec, multipliers), behaviour_action (SQRL, RRL-MF), init (the offline phase),
