@@ -30,6 +30,7 @@ from typing import Callable
 import eval as eval_cli
 import train as train_cli
 from tasrl_jax.config import BASELINE_ALGORITHMS
+from tasrl_jax.driver import release_compiled
 from tasrl_jax.progress import plot_metrics
 from tasrl_jax.reports import write_results
 from tasrl_jax.runs import RunLayout
@@ -177,6 +178,7 @@ def execute(steps: list[Step], log=print) -> int:
                 "(finished steps are kept)")
             return 1
         spent[step.kind].append(time.perf_counter() - step_start)
+        release_compiled()  # each step compiles its own programs; kept, their memory maps would add up
     log(f"[reproduce] all {len(steps)} steps done in {(time.perf_counter() - start) / 60:.1f} min")
     return 0
 

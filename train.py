@@ -142,11 +142,7 @@ def _all_stages(config: Config, layout: RunLayout, resume: bool, mesh=None, forc
     device the later stages' programs compile in background threads meanwhile (tasrl_jax.ahead)."""
     start = time.perf_counter()
     one_device = not distributed.is_sharded(mesh) and jax.process_count() == 1
-    # One seed only: compiling a multi-seed run's later programs in a background thread while its SAC
-    # chunks run crashed the process (a segfault inside JAX's persistent-cache read / write) in the test
-    # suite; multi-seed runs compile each stage's programs when the stage starts.
-    ahead_ok = one_device and config.num_seeds == 1
-    pending = ahead.start(lambda: _ahead_plan(config, layout), ahead_workers if ahead_ok else 0)
+    pending = ahead.start(lambda: _ahead_plan(config, layout), ahead_workers if one_device else 0)
 
     def wait(stage):
         for error in pending.wait(stage):

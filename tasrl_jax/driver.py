@@ -148,6 +148,15 @@ class RunnerLayout:
 _COMPILED: dict = {}
 
 
+def release_compiled() -> None:
+    """Drop every compiled program this process keeps (ours and JAX's in-memory caches). A process that
+    trains many configs one after another (the test suite) otherwise holds every executable it ever
+    compiled: each keeps its own memory maps, and past the kernel's limit (vm.max_map_count, 65 530
+    by default) XLA crashes. Later calls recompile, or load from the persistent cache."""
+    _COMPILED.clear()
+    jax.clear_caches()
+
+
 def compiled(
     trainer: Any, what: str, example: Any, num_iterations: int = 0, layout: RunnerLayout | None = None
 ) -> tuple[Callable, float]:

@@ -1,4 +1,7 @@
-"""Shared pytest options: `--runslow` enables tests marked `@pytest.mark.slow` (skipped by default)."""
+"""Shared pytest options: `--runslow` enables tests marked `@pytest.mark.slow` (skipped by default); after
+each test module the compiled programs are released (tasrl_jax.driver.release_compiled)."""
+
+import gc
 
 import pytest
 
@@ -14,6 +17,17 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if "slow" in item.keywords:
             item.add_marker(skip_slow)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_programs():
+    """One process runs every module's programs; without this it keeps each executable's memory maps and
+    crashed inside XLA past the kernel's map limit, late in the suite."""
+    yield
+    from tasrl_jax.driver import release_compiled
+
+    release_compiled()
+    gc.collect()
 
 
 # CI-sized budgets of a whole nav1 pipeline (seed 0); the run is shared by the tests that need one.
