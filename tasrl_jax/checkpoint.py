@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import shutil
 import time
@@ -39,6 +40,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from tasrl_jax import atomic, distributed
@@ -136,9 +138,16 @@ def latest_step(run_dir: str | Path) -> int | None:
     return steps[-1] if steps else None
 
 
+def _empty(x) -> bool:
+    return math.prod(np.shape(x)) == 0
+
+
 def _save_item(path: Path, tree: Any) -> None:
-    """One pytree with orbax (synchronously)."""
+    """One pytree with orbax (synchronously). orbax cannot save an array without elements (CarGoal1's
+    state has no mocap bodies): such a leaf is stored as a 0-d placeholder of its dtype, and restore
+    rebuilds it from the target's shape."""
     checkpointer = _checkpointer()
+    tree = jax.tree.map(lambda x: np.zeros((), _dtype(x)) if _empty(x) else x, tree)
     checkpointer.save(path.resolve(), tree)  # orbax needs an absolute path
     checkpointer.wait_until_finished()
 
@@ -287,10 +296,13 @@ def restore_checkpoint(
         verify_item(folder, name, meta)
         # Several processes: onto this process's first device (orbax's default may be another's).
         local = jax.sharding.SingleDeviceSharding(jax.local_devices()[0]) if jax.process_count() > 1 else None
-        abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), _dtype(x), sharding=local),  # noqa: B023
+        shape = lambda x: () if _empty(x) else np.shape(x)
+        abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(shape(x), _dtype(x), sharding=local),  # noqa: B023
                                 target)
         try:
-            restored[name] = _checkpointer().restore(path.resolve(), abstract)
+            tree = _checkpointer().restore(path.resolve(), abstract)
         except Exception as error:  # orbax raises many types for a corrupt or mismatched tree
             raise CheckpointError(f"cannot restore {path}: {type(error).__name__}: {error}") from error
+        restored[name] = jax.tree.map(lambda x, r: jnp.zeros(np.shape(x), _dtype(x)) if _empty(x) else r,
+                                      target, tree)
     return restored

@@ -57,6 +57,16 @@ def test_round_trip_of_a_pytree_with_config_json_beside_it(tmp_path):
     assert_trees_equal(restored, state)
 
 
+def test_arrays_without_elements_round_trip(tmp_path):
+    """orbax refuses to save a zero-size array; CarGoal1's env state holds one (no mocap bodies, (0, 4))."""
+    tree = {"mocap_quat": jnp.zeros((3, 0, 4), jnp.float32), "qpos": jnp.arange(6.0).reshape(3, 2),
+            "none": jnp.zeros((0,), jnp.int32)}
+    ckpt.save_checkpoint(tmp_path, 1, {"state": tree})
+    restored = ckpt.restore_checkpoint(tmp_path, {"state": jax.eval_shape(lambda: tree)})["state"]
+    assert restored["mocap_quat"].shape == (3, 0, 4) and restored["none"].dtype == jnp.int32
+    assert_trees_equal(restored, tree)
+
+
 def test_keeps_the_newest_checkpoints_and_restores_any_listed_step(tmp_path):
     for step in (1, 2, 3):
         ckpt.save_checkpoint(tmp_path, step, {"state": make_state(float(step))}, keep=2)
