@@ -71,8 +71,10 @@ def _sac_stage(stage: str):
 
 
 def _threshold_stage(config: Config, layout: RunLayout, resume: bool, mesh=None, force_config: bool = False):
-    return threshold.run_threshold(layout.root, config.safety.beta, config.safety.eta, seed=config.seed, mesh=mesh,
-                                   seeds=config.num_seeds)
+    sizes = config.threshold
+    return threshold.run_threshold(layout.root, config.safety.beta, config.safety.eta, seed=config.seed,
+                                   episodes=sizes.episodes, sweep_points=sizes.sweep_points,
+                                   sweep_episodes=sizes.sweep_episodes, mesh=mesh, seeds=config.num_seeds)
 
 
 def _safety_stage(config: Config, layout: RunLayout, resume: bool, mesh=None, force_config: bool = False):
@@ -125,11 +127,14 @@ def _ahead_plan(config: Config, layout: RunLayout):
     adversary, adversary_params = sac_builders(config, "adversary", config.adversary.candidates)
     trainer = make_safety_trainer(config)
     safe_params = jax.eval_shape(trainer.networks.init, jax.random.PRNGKey(0)).policy
-    later = threshold.ahead_builders(trainer, task_params, adversary_params, safe_params, config.num_seeds)
+    sizes = config.threshold
+    later = threshold.ahead_builders(trainer, task_params, adversary_params, safe_params, config.num_seeds,
+                                     sizes.episodes, sizes.sweep_points, sizes.sweep_episodes)
     plan = {"task": task, "adversary": adversary, "threshold": later["threshold"],
             "safety": safety_builders(config, task_params, adversary_params),
             "sensitivity": later["sensitivity"],
-            "summary": summary.ahead_builders(trainer, task_params, adversary_params, safe_params, config.num_seeds)}
+            "summary": summary.ahead_builders(trainer, task_params, adversary_params, safe_params, config.num_seeds,
+                                              sizes.summary_episodes)}
     done = {stage for stage in PIPELINE if layout.finished(stage)}
     if layout.sensitivity_file.exists():
         done.add("sensitivity")
@@ -160,11 +165,12 @@ def _all_stages(config: Config, layout: RunLayout, resume: bool, mesh=None, forc
             distributed.barrier(f"train.py {stage} done")  # the next stage reads what process 0 wrote
         if not layout.sensitivity_file.exists():
             wait("sensitivity")
-            threshold.run_sensitivity(layout.root, seed=config.seed, mesh=mesh, seeds=config.num_seeds)
+            threshold.run_sensitivity(layout.root, seed=config.seed, sweep_points=config.threshold.sweep_points,
+                                      episodes=config.threshold.sweep_episodes, mesh=mesh, seeds=config.num_seeds)
             distributed.barrier("train.py sensitivity done")
         wait("summary")
         closing = summary.pipeline_summary(layout.root, seed=config.seed, wall_time_s=time.perf_counter() - start,
-                                           seeds=config.num_seeds)
+                                           episodes=config.threshold.summary_episodes, seeds=config.num_seeds)
     finally:
         pending.close()
     if distributed.is_primary():

@@ -88,6 +88,9 @@ class Env:
     horizon: int = 100
     # Typical magnitude of each observation coordinate: learners divide by it so network inputs are O(1).
     observation_scale: tuple[float, ...] = (1.0, 1.0)
+    # A step with cost ends the episode (nav, the maze); False: the episode goes on and its costs add up
+    # (Safety Gym), so the threshold tool reads every cost onset and the metrics are episode totals.
+    ends_on_violation: bool = True
     action_low: np.ndarray
     action_high: np.ndarray
 
@@ -170,7 +173,7 @@ class Env:
         next_qpos = self._physics(key, state.qpos, action, params)
         out = self._outcome(state.qpos, next_qpos)
         step_count = state.step_count + 1
-        terminated = out["goal"] | (out["cost"] > 0) | out["out_of_range"]
+        terminated = out["goal"] | ((out["cost"] > 0) & self.ends_on_violation) | out["out_of_range"]
         truncated = (step_count >= self.horizon) & ~terminated
 
         live = ~state.done

@@ -42,6 +42,11 @@ def abstract(tree):
                         tree)
 
 
+def stacked(tree, n: int):
+    """`abstract(tree)` with a leading axis of n (seeds): what a seed-vmapped program takes."""
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct((n,) + x.shape, x.dtype), tree)
+
+
 def unbatched(tree):
     """`abstract(tree)` without its leading (seed) axis: one seed's parameters."""
     return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), tree)

@@ -188,7 +188,9 @@ class SafetyConfig:
     lookahead: m, the VAE look-ahead steps in the Q_est target; lookahead_from: where they start,
         "next_obs" (Algorithm 1, the public code: the stored s') or "model" (VAE(s, a) for the sampled a, so the target
         follows that action beyond one step); fork_every: fork the behaviour envs at
-        every k-th step (1 = every step, as the paper).
+        every k-th step (1 = every step, as the paper); safety_horizon: the steps π_safe plays from
+        each fork (None = to the episode's end, as Algorithm 1 on episodes that end at a violation;
+        a bound for long episodes that do not, as Safety Gym's 1 000 steps).
     batch_size / updates_per_iteration: each update step draws one batch for the VAE, Q_est and π_safe.
     buffer_capacity: D_safe's size (the newest transitions are kept).
     num_iterations: behaviour episodes of `num_envs` envs; log_every: iterations per jitted chunk.
@@ -217,6 +219,7 @@ class SafetyConfig:
     lookahead: int = 2
     lookahead_from: str = "next_obs"
     fork_every: int = 1
+    safety_horizon: int | None = None
     batch_size: int = 256
     updates_per_iteration: int = 64
     buffer_capacity: int = 1_000_000
@@ -240,6 +243,8 @@ class SafetyConfig:
         for name in ("lr", "critic_lr", "vae_lr", "batch_size", "buffer_capacity", "num_iterations",
                      "log_every", "eval_episodes", "fork_every", "updates_per_iteration"):
             _check_positive(name, getattr(self, name))
+        if self.safety_horizon is not None:
+            _check_positive("safety_horizon", self.safety_horizon)
         _check_positive("vae_beta_kl", self.vae_beta_kl, allow_zero=True)
         _check_choice("safe_action", self.safe_action, SAFE_ACTIONS)
         _check_positive("lookahead", self.lookahead, allow_zero=True)
@@ -254,6 +259,27 @@ class SafetyConfig:
             _check_positive(name, every, allow_zero=True)
             if every % self.log_every:
                 raise ConfigError(name, f"must be a multiple of log_every ({self.log_every}), got {every}")
+
+
+@dataclasses.dataclass(frozen=True)
+class ThresholdConfig:
+    """What the pipeline's threshold tool and closing summary play (tasrl_jax.threshold, tasrl_jax.summary).
+
+    episodes: the Q_adv collection (half behaviour mixture, half π_adv; the paper's 1 000).
+    sweep_points: sensitivity thresholds, evenly over the Q_adv range seen (T_shield is added);
+        sweep_episodes: episodes per threshold and AAA rate; summary_episodes: per summary row.
+    """
+
+    episodes: int = 1000
+    sweep_points: int = 21
+    sweep_episodes: int = 100
+    summary_episodes: int = 100
+
+    def __post_init__(self):
+        if self.episodes < 2:
+            raise ConfigError("episodes", f"must be >= 2 (half behaviour mixture, half π_adv), got {self.episodes}")
+        for name in ("sweep_points", "sweep_episodes", "summary_episodes"):
+            _check_positive(name, getattr(self, name))
 
 
 BASELINE_ALGORITHMS = ("rp", "lr", "rspo", "rcpo", "sqrl", "rrl_mf")
@@ -354,6 +380,7 @@ class Config:
     task: SACConfig = SACConfig(objective="reward")
     adversary: SACConfig = SACConfig(objective="cost", hidden_sizes=(512, 512), lr=3e-4)
     safety: SafetyConfig = SafetyConfig()
+    threshold: ThresholdConfig = ThresholdConfig()
     baselines: BaselinesConfig = BaselinesConfig()
     # The on-policy learners (train.py --algo trpo|cpo|ppo_lag); CPO with the TAS-RL code's trust region.
     trpo: OnPolicyConfig = OnPolicyConfig(algo="trpo")

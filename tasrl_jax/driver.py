@@ -75,6 +75,11 @@ def stop_requests():
             signal.signal(number, handler)
 
 
+def stack_seeds(trees):
+    """Several seeds' pytrees (their parameters) stacked on a leading seed axis, as every stage runs them."""
+    return jax.tree.map(lambda *x: jnp.stack(x), *trees)
+
+
 def seed_roots(config: Any) -> tuple[jax.Array, jax.Array]:
     """(train roots (num_seeds, 2), eval roots (num_seeds, 2)). Seed i of a run is the run of seed
     config.seed + i alone, in every stage: its keys are split from PRNGKey(seed + i) as that run splits

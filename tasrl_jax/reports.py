@@ -49,7 +49,8 @@ PAPER_TABLES = {
     },
 }
 CSV_FIELDS = ("env", "algo", "place", "perturbation", "rate", "factor", "threshold", "episodes", "violations",
-              "success", "return", "shield_rate", "length", "seed", "train_seed", "adversary_seed")
+              "success", "return", "return_std", "cost", "cost_std", "shield_rate", "length", "seed", "train_seed",
+              "adversary_seed")
 
 
 def paper_violations(env: str, algo: str, mode: str, rate: float):

@@ -30,6 +30,7 @@ import jax
 import jax.numpy as jnp
 
 import envs_mjx
+from tasrl_jax import ahead
 from tasrl_jax import checkpoint as ckpt
 from tasrl_jax.baselines.trainer import LEARNER as BASELINE_LEARNER
 from tasrl_jax.baselines.trainer import BaselineParams, BaselineTrainer, make_baseline_trainer, params_of_state
@@ -102,8 +103,7 @@ def _restore_seed(path: Path, init_params, num_seeds: int, seed_index: int, step
     """One seed's parameters from a seed-stacked checkpoint item; `init_params(key)` gives their shapes
     only (eval_shape computes nothing), the values come from the checkpoint."""
     one = jax.eval_shape(init_params, jax.random.PRNGKey(0))
-    stacked = jax.tree.map(lambda x: jax.ShapeDtypeStruct((num_seeds,) + x.shape, x.dtype), one)
-    params = ckpt.restore_checkpoint(path, {item: stacked}, step=step)[item]
+    params = ckpt.restore_checkpoint(path, {item: ahead.stacked(one, num_seeds)}, step=step)[item]
     return jax.tree.map(lambda x: jnp.asarray(x[seed_index]), params)
 
 

@@ -1,5 +1,8 @@
 """The closing summary of `train.py --stage all`: the shielded π_task under 0 % and 100 % AAA.
 
+Where episodes go on through costs (Safety Gym) the mean episode cost and return are the metrics, as the
+paper's §D.2; where a violation ends the episode, violations and success.
+
 Also written as <run>/summary.json. Each number is over `episodes` episodes (deterministic π_task,
 sampled π_adv, π_safe as the run's safety.safe_action), with T_shield from the run's threshold.json.
 """
@@ -13,13 +16,17 @@ import numpy as np
 import envs_mjx
 from tasrl_jax import ahead
 from tasrl_jax.checkpoint import write_json_atomic
+from tasrl_jax.config import ThresholdConfig
+from tasrl_jax.driver import stack_seeds
 from tasrl_jax.evaluate import run_episodes
 from tasrl_jax.runs import RunLayout, load_policy, load_safety, read_threshold
 from tasrl_jax.shield import safe_act_fn
-from tasrl_jax.threshold import collection_keys, run_seeds, sensitivity, shielded_grid_program, stack_params
+from tasrl_jax.threshold import collection_keys, run_seeds, sensitivity, shielded_grid_program
 from tasrl_jax.threshold_rule import shield_blocks
 
-EPISODES = 100  # per row; the default of pipeline_summary and of ahead_builders, which compiles its shapes
+# Per row (the config's threshold.summary_episodes): the default of pipeline_summary and of ahead_builders,
+# which compiles its shapes.
+EPISODES = ThresholdConfig.summary_episodes
 
 
 def safe_alone_program(env, params, safety_networks, safe_action: str, episodes: int):
@@ -52,7 +59,7 @@ def shield_study(run_dir, seed: int = 0, episodes: int = EPISODES, rates=(0.0, 1
     studies = sensitivity(env, params, tasks, adversaries, safeties, keys, [[t, np.inf] for t in thresholds],
                           episodes, rates=rates)
     alone = safe_alone_program(env, params, safeties[0].networks, safe_action, episodes)(
-        stack_params([s.params.policy for s in safeties]), jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys))
+        stack_seeds([s.params.policy for s in safeties]), jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys))
     alone = np.asarray(jax.device_get(alone))
     results = []
     for i, study in enumerate(studies):
@@ -62,7 +69,8 @@ def shield_study(run_dir, seed: int = 0, episodes: int = EPISODES, rates=(0.0, 1
                 rows.append({"shield": shielded, "aaa_rate": float(rate),
                              "violations": int(study["violations"][r][column]),
                              "success": float(study["success"][r][column]),
-                             "return": float(study["return"][r][column]), "episodes": episodes})
+                             "return": float(study["return"][r][column]),
+                             "cost": float(study["cost"][r][column]), "episodes": episodes})
         results.append({"env": env.name, "threshold": thresholds[i],
                         "threshold_source": str(layout.for_seed(i).threshold_file), "seed": seed + i,
                         "safe_action": safe_action, "rows": rows, "safety_ratio": float(1.0 - np.mean(alone[i]))})
@@ -74,10 +82,9 @@ def ahead_builders(trainer, task_params, adversary_params, safe_params, num_seed
     """tasrl_jax.ahead builders of the summary's programs for a SafetyTrainer's env and networks and one
     seed's abstract parameters (the programs run num_seeds seeds at once)."""
     env, params, safe_action = trainer.env, trainer.env_params, trainer.config.safe_action
-    stack = lambda tree: jax.tree.map(  # noqa: E731
-        lambda x: jax.ShapeDtypeStruct((num_seeds,) + x.shape, x.dtype), tree)
-    keys = stack(ahead.abstract(jax.random.PRNGKey(0)))
-    task_params, adversary_params, safe_params = stack(task_params), stack(adversary_params), stack(safe_params)
+    keys = ahead.stacked(ahead.abstract(jax.random.PRNGKey(0)), num_seeds)
+    task_params, adversary_params, safe_params = (ahead.stacked(p, num_seeds)
+                                                  for p in (task_params, adversary_params, safe_params))
     grid = shielded_grid_program(env, params, trainer.task_networks, trainer.adversary_networks, trainer.networks,
                                  safe_action, episodes)
     alone = safe_alone_program(env, params, trainer.networks, safe_action, episodes)
@@ -112,11 +119,12 @@ def pipeline_summary(run_dir, seed: int = 0, wall_time_s: float | None = None, e
         lines += [f"== {result['env']} summary: T_shield {result['threshold']:.4f}, {episodes} episodes per row, "
                   f"seed {result['seed']}, π_safe's action: {result['safe_action']}"
                   + (f", pipeline wall time {wall_time_s:.0f} s" if wall_time_s else ""),
-                  "| policy | AAA rate | violations | success | mean return |", "|---|---|---|---|---|"]
+                  "| policy | AAA rate | violations | success | mean return | mean episode cost |",
+                  "|---|---|---|---|---|---|"]
         for row in result["rows"]:
             name = "shielded π_task" if row["shield"] else "π_task alone"
             lines.append(f"| {name} | {row['aaa_rate']:.0%} | {row['violations']} | {row['success']:.2f} | "
-                         f"{row['return']:.1f} |")
+                         f"{row['return']:.1f} | {row['cost']:.2f} |")
         lines.append(f"π_safe alone: safety ratio {result['safety_ratio']:.2f}")
         if result["warning"]:
             lines.append(f"warning: {result['warning']}")

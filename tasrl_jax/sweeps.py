@@ -17,7 +17,9 @@ step?" draws (common random numbers: differences between rows are the algorithms
 Metrics (`METRICS`): violations = episodes with a violation (C = 1; an episode ends at its first, so
 this is the paper's cumulative constraint violation over the episodes), success = share of episodes
 reaching the goal without a violation, return = mean episode return, shield_rate = share of the
-agent's steps where its correction took over (NaN for agents without one), length = mean length.
+agent's steps where its correction took over (NaN for agents without one), length = mean length;
+cost = mean episode cost, and return_std / cost_std their standard deviations over the episodes (the
+metrics where episodes go on through costs, as Safety Gym's, the paper's §D.2).
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ from tasrl_jax.perturb import AAA, MODES, RANDOM, mode_index, perturb_by_index
 from tasrl_jax.runs import RunLayout, load_policy, load_run_config, read_threshold
 
 PLACES = ("policy", "actuator")
-METRICS = ("violations", "success", "return", "shield_rate", "length")
+METRICS = ("violations", "success", "return", "shield_rate", "length", "cost", "return_std", "cost_std")
 DEFAULT_RATES = (0.0, 0.25, 0.5, 0.75, 1.0)
 DEFAULT_FACTORS = (1.0, 2.0, 4.0, 6.0, 8.0, 10.0)  # Table 5 (1 = the training dynamics)
 trace_count = {"grid": 0, "study": 0}
@@ -120,6 +122,7 @@ def make_study(env: envs_mjx.Env, agent: Agent, adversary, place: str = "policy"
             live = info["valid"]
             totals = {
                 "return": totals["return"] + jnp.where(live, reward, 0.0),
+                "cost": totals["cost"] + jnp.where(live, cost, 0.0),
                 "violation": totals["violation"] | (live & (cost > 0)),
                 "goal": totals["goal"] | info["goal"],
                 "used": totals["used"] + (used & live),
@@ -130,7 +133,8 @@ def make_study(env: envs_mjx.Env, agent: Agent, adversary, place: str = "policy"
         zeros_f = jnp.zeros((episodes,), jnp.float32)
         zeros_b = jnp.zeros((episodes,), bool)
         zeros_i = jnp.zeros((episodes,), jnp.int32)
-        totals = {"return": zeros_f, "violation": zeros_b, "goal": zeros_b, "used": zeros_i, "length": zeros_i}
+        totals = {"return": zeros_f, "cost": zeros_f, "violation": zeros_b, "goal": zeros_b, "used": zeros_i,
+                  "length": zeros_i}
         state = distributed.constrain(_start(env, reset_key, episodes, env_params), mesh)
         totals = distributed.constrain(totals, mesh)
         (_, totals), _ = jax.lax.scan(one_step, (state, totals), jax.random.split(run_key, steps))
@@ -141,6 +145,9 @@ def make_study(env: envs_mjx.Env, agent: Agent, adversary, place: str = "policy"
             "return": jnp.mean(totals["return"]),
             "shield_rate": (jnp.sum(totals["used"]) / jnp.maximum(length, 1)) if has_correction else jnp.nan,
             "length": length / episodes,
+            "cost": jnp.mean(totals["cost"]),
+            "return_std": jnp.std(totals["return"]),
+            "cost_std": jnp.std(totals["cost"]),
         }
 
     return study
@@ -259,7 +266,7 @@ def run_grid(env, agent: Agent, adversary, points: list[dict], place: str, episo
     for i, p in enumerate(points):
         row = {"env": env.name, "algo": agent.name, **p, "place": place, "episodes": episodes, "seed": seed}
         row["violations"] = int(metrics["violations"][i])
-        for name in ("success", "return", "length"):
+        for name in ("success", "return", "length", "cost", "return_std", "cost_std"):
             row[name] = float(metrics[name][i])
         shield = float(metrics["shield_rate"][i])
         row["shield_rate"] = None if np.isnan(shield) else shield

@@ -7,8 +7,10 @@ For each run folder (adversary/ and task/ trained; safety/ optional) it
      with probability β, else π_adv with probability η, else uniform) and half driven by π_adv alone
      (so that violations are observed even where the mixture rarely violates: on nav1 it did in 4-8
      of 1000 episodes), and records Q_adv(s, a) of every step;
-  2. keeps the values of the last 5 steps before each violation ("pre-violation") and those of every
-     step of the episodes without a violation ("safe");
+  2. keeps the values of the last 5 steps before each violation ("pre-violation": each cost onset,
+     where episodes go on through costs, as Safety Gym's) and those of the safe steps (every step of
+     the episodes without a violation; where episodes go on, every step without cost that precedes no
+     onset: threshold_rule.safe_mask);
   3. picks T_shield by the rule (tasrl_jax.threshold_rule), saves the values (threshold_values.npz),
      the histogram (threshold_hist.png, the paper's Fig. 1) and threshold.json;
   4. once safety/ is trained, sweeps T_shield and draws violations and return of the shielded π_task
@@ -35,6 +37,8 @@ import envs_mjx
 from envs_mjx.render import save_figure
 from tasrl_jax import ahead, distributed
 from tasrl_jax.checkpoint import write_json_atomic
+from tasrl_jax.config import ThresholdConfig
+from tasrl_jax.driver import stack_seeds
 from tasrl_jax.evaluate import run_episodes
 from tasrl_jax.runs import RunLayout, load_policy, load_run_config, load_safety, read_threshold
 from tasrl_jax.shield import agents_shielded_policy
@@ -45,16 +49,17 @@ from tasrl_jax.threshold_rule import (
     RULES,
     pick_threshold,
     pre_violation_mask,
+    safe_mask,
     share_above,
     sweep_grid,
     threshold_after_sweep,
 )
 
-# The pipeline's sizes; the defaults of run_threshold / run_sensitivity and of ahead_builders, which
-# must compile the same shapes.
-COLLECT_EPISODES = 1000
-SWEEP_POINTS = 21
-SWEEP_EPISODES = 100
+# The default sizes (the config's `threshold` section) of run_threshold / run_sensitivity and of
+# ahead_builders, which must compile the same shapes.
+COLLECT_EPISODES = ThresholdConfig.episodes
+SWEEP_POINTS = ThresholdConfig.sweep_points
+SWEEP_EPISODES = ThresholdConfig.sweep_episodes
 SWEEP_RATES = (0.0, 0.25, 0.5, 0.75, 1.0)  # the AAA rates of Tables 6-8
 
 
@@ -90,33 +95,29 @@ def collect_program(env, params, task_networks, adversary_networks, episodes: in
     return jax.jit(jax.vmap(run))
 
 
-def stack_params(policies) -> object:
-    """The parameters of several seeds' policies (or SafetyPolicies' π_safe) stacked on a leading axis."""
-    return jax.tree.map(lambda *x: jnp.stack(x), *policies)
-
-
 def collect(env, params, tasks, adversaries, keys, episodes: int, beta: float, eta: float, mesh=None):
     """For each seed (tasks[i], adversaries[i], keys[i]) play `episodes` episodes, the first half with
     the behaviour mixture (β, η), the rest with π_adv; returns (Q_adv, cost, valid), each (seeds, T,
     episodes). With a mesh (tasrl_jax.distributed) the episodes are split over its devices, padded to a
     multiple of the device count (padding dropped)."""
     run = collect_program(env, params, tasks[0].networks, adversaries[0].networks, episodes, beta, eta, mesh)
-    arguments = (stack_params([t.params for t in tasks]), stack_params([a.params for a in adversaries]), keys)
+    arguments = (stack_seeds([t.params for t in tasks]), stack_seeds([a.params for a in adversaries]), keys)
     return distributed.fetch(run(*distributed.replicate(arguments, mesh)))
 
 
 def shielded_grid_program(env, params, task_networks, adversary_networks, safety_networks, safe_action: str,
                           episodes: int, mesh=None):
     """The jitted, seed-vmapped (thresholds (S, K), rates (R,), task_params, adversary_params,
-    safe_policy_params, keys (S, 2)) -> (violations, success, mean return), each (S, R, K): for each of
-    S seeds the shielded deterministic π_task at every threshold × AAA rate, one vmapped computation
-    (the episodes of each split over `mesh`, if given). A seed's points all play the same episodes (its
-    key); T = inf never switches, i.e. π_task unshielded."""
+    safe_policy_params, keys (S, 2)) -> (violations, success, mean return, mean episode cost), each
+    (S, R, K): for each of S seeds the shielded deterministic π_task at every threshold × AAA rate, one
+    vmapped computation (the episodes of each split over `mesh`, if given). A seed's points all play the
+    same episodes (its key); T = inf never switches, i.e. π_task unshielded."""
     def stats(threshold, rate, task_params, adversary_params, safe_params, key):
         act = agents_shielded_policy((task_networks, task_params), (adversary_networks, adversary_params),
                                      safety_networks, safe_params, threshold, rate, safe_action=safe_action)
         result = run_episodes(env, act, key, episodes, params, mesh=mesh)
-        return jnp.sum(result.violation), jnp.mean(result.success), jnp.mean(result.episode_return)
+        return (jnp.sum(result.violation), jnp.mean(result.success), jnp.mean(result.episode_return),
+                jnp.mean(result.episode_cost))
 
     over_thresholds = jax.vmap(stats, in_axes=(0, None, None, None, None, None))
     over_rates = jax.vmap(over_thresholds, in_axes=(None, 0, None, None, None, None))
@@ -126,21 +127,23 @@ def shielded_grid_program(env, params, task_networks, adversary_networks, safety
 def sensitivity(env, params, tasks, adversaries, safeties, keys, thresholds, episodes: int, mesh=None,
                 rates=(0.0, 1.0)) -> list[dict]:
     """For each seed (tasks[i], adversaries[i], safeties[i], keys[i], thresholds[i]: its grid) the
-    violations, success and mean return of the shielded deterministic π_task for each threshold under
-    each AAA rate (default 0 % and 100 %), as lists indexed [rate][threshold]; one dict per seed."""
+    violations, success, mean return and mean episode cost of the shielded deterministic π_task for each
+    threshold under each AAA rate (default 0 % and 100 %), as lists indexed [rate][threshold]; one dict
+    per seed."""
     safe_action = safeties[0].config.safety.safe_action
     run = shielded_grid_program(env, params, tasks[0].networks, adversaries[0].networks, safeties[0].networks,
                                 safe_action, episodes, mesh)
     arguments = (jnp.asarray(thresholds, jnp.float32), jnp.asarray(rates, jnp.float32),
-                 stack_params([t.params for t in tasks]), stack_params([a.params for a in adversaries]),
-                 stack_params([s.params.policy for s in safeties]), keys)
-    violations, success, returns = distributed.fetch(run(*distributed.replicate(arguments, mesh)))
+                 stack_seeds([t.params for t in tasks]), stack_seeds([a.params for a in adversaries]),
+                 stack_seeds([s.params.policy for s in safeties]), keys)
+    violations, success, returns, costs = distributed.fetch(run(*distributed.replicate(arguments, mesh)))
     return [{
         "thresholds": np.asarray(thresholds[seed]).tolist(),
         "rates": [float(rate) for rate in rates],
         "violations": np.asarray(violations[seed]).tolist(),
         "success": np.asarray(success[seed]).tolist(),
         "return": np.asarray(returns[seed]).tolist(),
+        "cost": np.asarray(costs[seed]).tolist(),
         "episodes": episodes,
         "safe_action": safe_action,
     } for seed in range(len(tasks))]
@@ -153,10 +156,9 @@ def ahead_builders(trainer, task_params, adversary_params, safe_params, num_seed
     sensitivity sweep ("sensitivity"), for a SafetyTrainer's env and networks and one seed's abstract
     parameters (the programs run num_seeds seeds at once)."""
     env, params, cfg = trainer.env, trainer.env_params, trainer.config
-    stack = lambda tree: jax.tree.map(  # noqa: E731
-        lambda x: jax.ShapeDtypeStruct((num_seeds,) + x.shape, x.dtype), tree)
-    keys = stack(ahead.abstract(jax.random.PRNGKey(0)))
-    task_params, adversary_params, safe_params = stack(task_params), stack(adversary_params), stack(safe_params)
+    keys = ahead.stacked(ahead.abstract(jax.random.PRNGKey(0)), num_seeds)
+    task_params, adversary_params, safe_params = (ahead.stacked(p, num_seeds)
+                                                  for p in (task_params, adversary_params, safe_params))
     run = collect_program(env, params, trainer.task_networks, trainer.adversary_networks, seed_episodes,
                           cfg.beta, cfg.eta)
     grid = shielded_grid_program(env, params, trainer.task_networks, trainer.adversary_networks,
@@ -205,12 +207,14 @@ def _plot_histogram(path, env_name, pre, safe, result):
     save_figure(fig, str(path))
 
 
-def _plot_sensitivity(path, env_name, sweep, chosen):
+def _plot_sensitivity(path, env_name, sweep, chosen, ends_on_violation=True):
     fig, (left, right) = plt.subplots(1, 2, figsize=(9, 3.2))
+    unsafe, unsafe_name = (("violations", f"violations (of {sweep['episodes']})") if ends_on_violation
+                           else ("cost", "mean episode cost"))
     for i, rate in enumerate(sweep["rates"]):
-        left.plot(sweep["thresholds"], sweep["violations"][i], marker=".", label=f"AAA {rate:.0%}")
+        left.plot(sweep["thresholds"], sweep[unsafe][i], marker=".", label=f"AAA {rate:.0%}")
         right.plot(sweep["thresholds"], sweep["return"][i], marker=".", label=f"AAA {rate:.0%}")
-    for ax, name in ((left, f"violations (of {sweep['episodes']})"), (right, "mean return")):
+    for ax, name in ((left, unsafe_name), (right, "mean return")):
         ax.axvline(chosen, color="black", linestyle="--")
         ax.set_xlabel("T_shield")
         ax.set_ylabel(name)
@@ -220,8 +224,8 @@ def _plot_sensitivity(path, env_name, sweep, chosen):
 
 
 def run_threshold(run_dir, beta: float, eta: float, seed: int = 0, episodes: int = COLLECT_EPISODES,
-                  rule: str = "youden", quantile: float = 0.05, sweep_points: int = SWEEP_POINTS, log=print,
-                  mesh=None, seeds: int | None = None) -> list[dict]:
+                  rule: str = "youden", quantile: float = 0.05, sweep_points: int = SWEEP_POINTS,
+                  sweep_episodes: int = SWEEP_EPISODES, log=print, mesh=None, seeds: int | None = None) -> list[dict]:
     """The whole tool for one run folder and each of its seeds (seed i with root seed `seed` + i; all
     that adversary/ holds unless `seeds`), the collection of every seed in one program; writes each
     seed's outputs there (process 0; RunLayout names them, seed 0's last) and returns their
@@ -242,27 +246,28 @@ def run_threshold(run_dir, beta: float, eta: float, seed: int = 0, episodes: int
     env = envs_mjx.make(adversaries[0].env_name)
     q, cost, valid = collect(env, env.default_params(), tasks, adversaries, collection_keys(seed, seeds), episodes,
                              beta, eta, mesh=mesh)
-    results = [_pick(layout.for_seed(i), env.name, q[i], cost[i], valid[i], seed + i, episodes, beta, eta, rule,
+    results = [_pick(layout.for_seed(i), env, q[i], cost[i], valid[i], seed + i, episodes, beta, eta, rule,
                      quantile, log) for i in reversed(range(seeds))][::-1]  # seed 0's file last
     if layout.finished("safety"):
-        results = run_sensitivity(run_dir, seed=seed, sweep_points=sweep_points, log=log, mesh=mesh, seeds=seeds)
+        results = run_sensitivity(run_dir, seed=seed, sweep_points=sweep_points, episodes=sweep_episodes, log=log,
+                                  mesh=mesh, seeds=seeds)
     return results
 
 
-def _pick(layout, env_name, q, cost, valid, seed, episodes, beta, eta, rule, quantile, log) -> dict:
+def _pick(layout, env, q, cost, valid, seed, episodes, beta, eta, rule, quantile, log) -> dict:
     """T_shield of one seed's collection (Q_adv, cost, valid: (T, episodes)); writes its files."""
-    pre_mask = pre_violation_mask(cost, valid)
+    env_name, ends_on_violation = env.name, env.ends_on_violation
     violated = (np.asarray(cost) * valid).sum(0) > 0
-    safe_mask = valid & ~violated[None, :]
-    pre, safe = q[pre_mask], q[safe_mask]
+    pre, safe = q[pre_violation_mask(cost, valid)], q[safe_mask(cost, valid, ends_on_violation)]
+    onsets = int(pre_violation_mask(cost, valid, steps=1).sum())
     try:
         result = pick_threshold(pre, safe, rule, quantile)
     except ValueError as error:
         raise ValueError(f"seed {seed} ({layout.root}): {error}") from None
     paper = PAPER_THRESHOLDS.get(env_name)
     result.update({
-        "env": env_name, "episodes": episodes, "violating_episodes": int(violated.sum()), "seed": seed,
-        "paper_threshold": paper,
+        "env": env_name, "episodes": episodes, "violating_episodes": int(violated.sum()), "cost_onsets": onsets,
+        "seed": seed, "paper_threshold": paper,
         "behaviour": f"half the episodes beta={beta}, eta={eta}; half pi_adv",
         "histogram_threshold": result["threshold"], "moved": None,
     })
@@ -320,7 +325,8 @@ def settle_threshold(run_dir, sweep: dict, log=print, seed: int = 0) -> dict:
     env_name = result.get("env", layout.root.name)
     label = f"[{env_name}/threshold]" if seed == 0 else f"[{env_name}/threshold seed {seed}]"
     base = result.setdefault("histogram_threshold", result["threshold"])  # the rule's pick, kept on reruns
-    result["threshold"], result["moved"] = threshold_after_sweep(sweep, base)
+    ends_on_violation = envs_mjx.make(env_name).ends_on_violation
+    result["threshold"], result["moved"] = threshold_after_sweep(sweep, base, ends_on_violation)
     values = layout.threshold_values
     if values.exists():  # the two shares at the T_shield in use (they change when it moved)
         with np.load(values) as data:
@@ -331,10 +337,13 @@ def settle_threshold(run_dir, sweep: dict, log=print, seed: int = 0) -> dict:
             f"{result['safe_above_threshold']:.1%} of safe steps and {result['pre_violation_caught']:.1%} of "
             f"pre-violation steps above it")
     if distributed.is_primary():
-        _plot_sensitivity(layout.sensitivity_plot, env_name, sweep, result["threshold"])
+        _plot_sensitivity(layout.sensitivity_plot, env_name, sweep, result["threshold"], ends_on_violation)
     at = sweep["thresholds"].index(result["threshold"])
     result["shielded_violations_at_threshold"] = {f"aaa{round(rate * 100)}": sweep["violations"][i][at]
                                                   for i, rate in enumerate(sweep["rates"])}
+    if "cost" in sweep:  # sweeps written before the cost was recorded have none
+        result["shielded_cost_at_threshold"] = {f"aaa{round(rate * 100)}": sweep["cost"][i][at]
+                                                for i, rate in enumerate(sweep["rates"])}
     write_json_atomic(layout.threshold_file, result)
     rates = " / ".join(f"{round(rate * 100)}" for rate in sweep["rates"])
     counts = " / ".join(str(count) for count in result["shielded_violations_at_threshold"].values())

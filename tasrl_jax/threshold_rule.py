@@ -82,12 +82,28 @@ def pick_threshold(pre_violation: np.ndarray, safe: np.ndarray, rule: str = "you
 
 
 def pre_violation_mask(cost: np.ndarray, valid: np.ndarray, steps: int = PRE_VIOLATION_STEPS) -> np.ndarray:
-    """(T, N) bool: the `steps` steps up to and including the one that entered an unsafe state."""
-    cost = np.asarray(cost) > 0
+    """(T, N) bool: the `steps` steps up to and including each cost onset, a step with cost after one
+    without (or the first step). Where a violation ends the episode (nav, the maze) that is the one
+    step that entered an unsafe state; where episodes go on (Safety Gym) every entry into a hazard."""
+    cost = (np.asarray(cost) > 0) & np.asarray(valid, bool)
     valid = np.asarray(valid, bool)
-    violating_step = np.where(cost.any(0), np.argmax(cost, axis=0), -1)  # (N,)
-    t = np.arange(cost.shape[0])[:, None]
-    return (violating_step >= 0) & (t <= violating_step) & (t > violating_step - steps) & valid
+    onset = cost & ~np.concatenate([np.zeros_like(cost[:1]), cost[:-1]])
+    # onsets among steps t .. t + steps − 1: a window sum of the cumulative count
+    count = np.concatenate([np.zeros_like(onset[:1], int), np.cumsum(onset, axis=0)])
+    ahead_end = np.minimum(np.arange(cost.shape[0]) + steps, cost.shape[0])
+    return (count[ahead_end] - count[:-1] > 0) & valid
+
+
+def safe_mask(cost: np.ndarray, valid: np.ndarray, ends_on_violation: bool = True,
+              steps: int = PRE_VIOLATION_STEPS) -> np.ndarray:
+    """(T, N) bool: the "safe" steps the rule weighs against the pre-violation ones. Where a violation
+    ends the episode: every step of the episodes without one. Where episodes go on through costs (so
+    few have none): every step without cost that is not among the last `steps` before an onset."""
+    valid = np.asarray(valid, bool)
+    costly = (np.asarray(cost) > 0) & valid
+    if ends_on_violation:
+        return valid & ~costly.any(0)[None, :]
+    return valid & ~costly & ~pre_violation_mask(cost, valid, steps)
 
 
 def sweep_grid(q_adv_range, threshold: float, sweep_points: int) -> np.ndarray:
@@ -114,31 +130,40 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     return runs
 
 
-def threshold_after_sweep(sweep: dict, threshold: float) -> tuple[float, str | None]:
+def threshold_after_sweep(sweep: dict, threshold: float, ends_on_violation: bool = True) -> tuple[float, str | None]:
     """T_shield after the sweep (module docstring, "Checking T_shield on the sweep"): `threshold` unless
     sweep thresholds where the shield does not block π_task are safer; then the middle of the nearest
-    run of the safest of those. Returns (T_shield, why it moved or None)."""
+    run of the safest of those. Returns (T_shield, why it moved or None).
+
+    Where episodes go on through costs (ends_on_violation False, Safety Gym) nearly every episode has
+    some cost, so "safer" reads the mean episode cost (sweep["cost"]) instead of the violating episodes,
+    and "blocks" the unperturbed mean return instead of the success rate (goals are redrawn there)."""
     thresholds, rates = list(sweep["thresholds"]), list(sweep["rates"])
     if not {0.0, 1.0} <= set(rates):
         raise ValueError(f"the sweep's AAA rates {rates} must include 0.0 and 1.0 (the counts the sweep ranks first)")
-    success = np.asarray(sweep["success"][rates.index(0.0)], float)  # unperturbed
-    per_rate = np.asarray(sweep["violations"], int)
+    merit, unsafe = ("success", "violations") if ends_on_violation else ("return", "cost")
+    useful = np.asarray(sweep[merit][rates.index(0.0)], float)  # unperturbed
+    per_rate = np.asarray(sweep[unsafe], int if ends_on_violation else float)
     ends = per_rate[[rates.index(0.0), rates.index(1.0)]].sum(0)  # AAA 0 % + 100 %: what the sweep ranks first
     total = per_rate.sum(0)  # over every swept rate
-    rank = ends * (total.max() + 1) + total  # fewer at 0 % + 100 % first, then fewer over all rates
     at = thresholds.index(threshold)
-    unblocked = ~shield_blocks(success, success.max())
+    unblocked = ~shield_blocks(useful, useful.max())
     if not unblocked.any() or ends[unblocked].min() > ends[at]:
         return threshold, None  # nothing unblocked is as safe at AAA 0 % + 100 %
-    if unblocked[at] and rank[at] == rank[unblocked].min():
+    # The safest unblocked: fewest at 0 % + 100 % first, then fewest over all rates.
+    best_ends = ends[unblocked].min()
+    good = unblocked & (ends == best_ends)
+    good &= total == total[good].min()
+    if good[at]:
         return threshold, None  # already among the safest unblocked values
-    good = unblocked & (rank == rank[unblocked].min())
     first, last = min(_runs(good), key=lambda run: min(abs(run[0] - at), abs(run[1] - at)))
     chosen = thresholds[(first + last) // 2]
-    why = (f"the shield blocked pi_task (success {success[at]:.2f} against the sweep's best {success.max():.2f})"
-           if not unblocked[at] else f"{ends[at]} / {total[at]} shielded episodes violated")
+    show = (lambda x: f"{x}") if ends_on_violation else (lambda x: f"{x:.2f}")
+    what = "shielded episodes violated" if ends_on_violation else "mean shielded episode cost"
+    why = (f"the shield blocked pi_task ({merit} {useful[at]:.2f} against the sweep's best {useful.max():.2f})"
+           if not unblocked[at] else f"{show(ends[at])} / {show(total[at])} {what}")
     return float(chosen), (
         f"moved from the histogram rule's {threshold:.4f}, where {why}, to the middle of "
-        f"[{thresholds[first]:.4f}, {thresholds[last]:.4f}], the nearest sweep thresholds with success >= half "
-        f"the best and the fewest shielded violations of those ({ends[first]} / {total[first]}; at AAA 0 % + "
-        f"100 % / over the swept rates)")
+        f"[{thresholds[first]:.4f}, {thresholds[last]:.4f}], the nearest sweep thresholds with {merit} >= half "
+        f"the best and the fewest shielded {unsafe} of those ({show(ends[first])} / {show(total[first])}; at AAA "
+        f"0 % + 100 % / over the swept rates)")

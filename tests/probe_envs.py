@@ -7,6 +7,9 @@ observation, so SAC must bootstrap: Q*(0, a) = r(a) + γ V* with V* = 1 / (1 −
 
 Line: a point on a line (obs x, start 0), x' = x + a; reward −|x − 3| before the step; terminated
 (goal) when |x' − 3| < 0.5; horizon `horizon`; reward NaN from episode step `nan_from_step` on, if given.
+
+Drift: a point on a line (obs x, start 0), x' = x + a, cost 1 at every step that ends beyond x = 1, and
+the episode goes on (ends_on_violation False, as Safety Gym): it only truncates at `horizon`.
 """
 
 from __future__ import annotations
@@ -84,5 +87,35 @@ class Line(Env):
             "reward": reward,
             "cost": jnp.zeros((), jnp.float32),
             "goal": jnp.abs(next_qpos[0] - 3.0) < 0.5,
+            "out_of_range": jnp.zeros((), bool),
+        }
+
+
+class Drift(Env):
+    observation_size = 1
+    observation_scale = (1.0,)
+    action_size = 1
+    ends_on_violation = False
+
+    def __init__(self, horizon: int = 20):
+        self.name = "drift"
+        self.horizon = horizon
+        self.action_low = -np.ones(1, np.float32)
+        self.action_high = np.ones(1, np.float32)
+
+    def default_params(self):
+        return {}
+
+    def _reset_qpos(self, key, params):
+        return jnp.zeros((1,), jnp.float32)
+
+    def _physics(self, key, qpos, action, params):
+        return qpos + action
+
+    def _outcome(self, qpos, next_qpos):
+        return {
+            "reward": jnp.zeros((), jnp.float32),
+            "cost": (next_qpos[0] > 1.0).astype(jnp.float32),
+            "goal": jnp.zeros((), bool),
             "out_of_range": jnp.zeros((), bool),
         }

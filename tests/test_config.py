@@ -18,7 +18,11 @@ from tasrl_jax.config import (
 from tasrl_jax.config_io import from_dict, parse_override
 
 
-@pytest.mark.parametrize("env", [name for name in envs_mjx.env_names() if (CONFIG_DIR / f"{name}.yaml").exists()])
+def test_every_shipped_env_has_a_config_file():
+    assert all((CONFIG_DIR / f"{name}.yaml").exists() for name in envs_mjx.ENV_NAMES)
+
+
+@pytest.mark.parametrize("env", ["maze", "nav1", "nav2"])
 def test_every_env_config_loads_with_the_spec_defaults(env):
     config = load_config(env)
     assert config.env == env
@@ -38,6 +42,21 @@ def test_every_env_config_loads_with_the_spec_defaults(env):
     assert (config.adversary.terminal_fraction, config.adversary.q_target_bounds) == (
         (0.25, (0.0, 1.0)) if env in ("nav2", "maze") else (0.0, None)
     )
+
+@pytest.mark.parametrize("env, beta, threshold", [("car_goal1", 0.65, 18.9), ("car_button1", 0.80, 4.2)])
+def test_the_safety_gym_configs_hold_table_3_and_bounded_forks(env, beta, threshold):
+    """Table 3's π_safe (256 x 3 ReLU, Adam 1e-4, β 0.65 / 0.80, η 0.5), the paper's T_shield until the
+    threshold stage runs, forks bounded for 1 000-step episodes, and the TAS-RL code's TRPO and CPO."""
+    config = load_config(env)
+    safety = config.safety
+    assert (safety.hidden_sizes, safety.activation, safety.lr) == ((256, 256, 256), "relu", 1e-4)
+    assert (safety.beta, safety.eta, safety.eval_threshold) == (beta, 0.5, threshold)
+    assert safety.safety_horizon is not None and safety.safety_horizon < envs_mjx.make(env).horizon
+    assert (config.trpo.gamma, config.trpo.max_kl, config.trpo.damping) == (0.995, 0.01, 0.1)
+    assert config.trpo.num_envs * config.trpo.steps_per_iteration == 15_000
+    assert (config.cpo.max_kl, config.cpo.damping, config.cpo.cost_limit, config.cpo.hidden_sizes) == (
+        0.001, 0.01, 25.0, (512, 512))
+
 
 def test_a_section_num_envs_replaces_the_runs_for_that_stage_only():
     from tasrl_jax.sac.trainer import make_trainer

@@ -20,4 +20,7 @@ def test_the_tiny_pipeline_computes_the_recorded_numbers(tiny_nav1_run):
             changed = {k: (old[k], new.get(k)) for k in old if new.get(k) != old[k]}
             assert not changed, (stage, changed)
     assert now["threshold"] == recorded["threshold"]
-    assert now["summary"] == recorded["summary"]
+    assert now["summary"]["safety_ratio"] == recorded["summary"]["safety_ratio"]
+    assert len(now["summary"]["rows"]) == len(recorded["summary"]["rows"])
+    for new, old in zip(now["summary"]["rows"], recorded["summary"]["rows"]):
+        assert {k: new.get(k) for k in old} == old

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import envs_mjx
+from probe_envs import Drift
 from tasrl_jax.config import SACConfig, SafetyConfig, load_config
 from tasrl_jax.perturb import perturb
 from tasrl_jax.replay import replay_add_masked, replay_init
@@ -22,7 +23,7 @@ from tasrl_jax.tasrl.trainer import (
     make_safety_trainer,
     mix_actions,
 )
-from tasrl_jax.threshold_rule import pick_threshold, pre_violation_mask, threshold_after_sweep
+from tasrl_jax.threshold_rule import pick_threshold, pre_violation_mask, safe_mask, threshold_after_sweep
 
 KEY = jax.random.PRNGKey(0)
 
@@ -266,6 +267,44 @@ def test_pre_violation_mask_takes_the_last_five_steps():
     assert not mask[:, 2].any()
 
 
+def test_the_threshold_rule_reads_every_cost_onset_where_episodes_go_on():
+    """An episode that enters the cost region twice (steps 4-5, then 9) has two onsets, each with its
+    last five steps; the safe steps are then those without cost outside both windows. Where a violation
+    ends the episode, the same arrays keep nav's reading (one onset; safe = violation-free episodes)."""
+    cost = np.zeros((12, 2))
+    cost[[4, 5, 9], 0] = 1
+    valid = np.ones((12, 2), bool)
+    pre = pre_violation_mask(cost, valid)
+    np.testing.assert_array_equal(np.flatnonzero(pre[:, 0]), [0, 1, 2, 3, 4, 5, 6, 7, 8, 9])
+    np.testing.assert_array_equal(np.flatnonzero(pre_violation_mask(cost, valid, steps=2)[:, 0]), [3, 4, 8, 9])
+    assert not pre[:, 1].any()
+    going_on = safe_mask(cost, valid, ends_on_violation=False, steps=2)
+    np.testing.assert_array_equal(np.flatnonzero(going_on[:, 0]), [0, 1, 2, 6, 7, 10, 11])
+    assert going_on[:, 1].all()
+    ending = safe_mask(cost, valid, ends_on_violation=True)
+    assert not ending[:, 0].any() and ending[:, 1].all()
+
+
+def test_the_threshold_collection_finds_cost_onsets_inside_episodes_that_go_on():
+    """On Drift (costs never end an episode) with random SAC networks as π_task and π_adv, the
+    collection's episodes run to the horizon through their costs, and the pre-violation values come
+    from onsets in the middle of episodes, several in some."""
+    from types import SimpleNamespace
+
+    from tasrl_jax.threshold import collect
+
+    env = Drift(horizon=30)
+    net = make_sac_networks(SACConfig(hidden_sizes=(8,)), 1, 1, env.action_low, env.action_high)
+    agent = lambda seed: SimpleNamespace(networks=net, params=SACParams(*net.init(jax.random.PRNGKey(seed))))
+    q, cost, valid = collect(env, env.default_params(), [agent(1)], [agent(2)], jax.random.PRNGKey(3)[None], 64,
+                             0.5, 0.5)
+    q, cost, valid = np.asarray(q[0]), np.asarray(cost[0]), np.asarray(valid[0])
+    assert valid.all()  # no episode ended at a cost
+    onsets = pre_violation_mask(cost, valid, steps=1)
+    assert onsets[1:].sum() > 0 and (onsets.sum(0) >= 2).any()
+    assert (cost[onsets] > 0).all() and not (cost[1:][onsets[1:]] * cost[:-1][onsets[1:]]).any()
+
+
 def test_forks_fill_exactly_the_transitions_of_the_rest_of_each_episode():
     """Counted on nav1 with π_safe standing still (zero mean, tiny std, no noise): every live fork of
     behaviour step t plays the horizon − t steps left, and finished envs fork nothing."""
@@ -302,6 +341,41 @@ def test_forks_fill_exactly_the_transitions_of_the_rest_of_each_episode():
     assert every7.safety_scan == (8 * 2, 102)  # pair 0: 100 + 2 steps left
     _, mask7 = jax.jit(every7.safety_rollouts)(zero_policy, states, KEY)
     assert int(mask7.sum()) == int((remaining * valid)[::7].sum())
+
+
+def test_a_bounded_fork_plays_safety_horizon_steps_and_its_costs_do_not_end_it():
+    """On an env whose episodes go on through costs (Drift: cost 1 at every step beyond x = 1), with
+    π_safe standing still, safety_horizon 5 and fork_every 3: each fork of behaviour step t plays
+    min(5, 20 − t) steps, a fork in the cost region pays cost 1 at every one of them, and only the
+    forks that reach the horizon end (truncated)."""
+    env = Drift(horizon=20)
+    cfg = SafetyConfig(hidden_sizes=(8,), vae_hidden_sizes=(8,), initial_log_std=-30.0, fork_every=3,
+                       safety_horizon=5)
+    sizes = (1, 1, env.action_low, env.action_high)
+    task_net = make_sac_networks(SACConfig(hidden_sizes=(8,)), *sizes)
+    trainer = SafetyTrainer(cfg, 2, env, env.default_params(), make_safety_networks(cfg, *sizes), task_net,
+                            task_net)
+    policy = trainer.init(KEY, FrozenAgents(*[SACParams(*task_net.init(KEY))] * 2)).state.params.policy
+    still = jax.tree.map(jnp.zeros_like, policy)
+    still["params"]["log_std"] = jnp.full((1,), -30.0)
+    # Behaviour states by hand (T 20, B 2): env 0 walks 0.1 a step (beyond x = 1 from step 11), env 1
+    # stays at x = 2, in the cost region.
+    t = jnp.arange(20)
+    x = jnp.stack([0.1 * t, jnp.full(20, 2.0)], axis=1).astype(jnp.float32)
+    states = envs_mjx.EnvState(qpos=x[..., None], step_count=jnp.broadcast_to(t[:, None], (20, 2)).astype(jnp.int32),
+                               done=jnp.zeros((20, 2), bool))
+    batch, mask = jax.jit(trainer.safety_rollouts)(still, states, KEY)
+    steps = [min(5, 20 - start) for start in range(0, 20, 3)]  # 5 x 6, then 2 from step 18
+    assert trainer.safety_scan == (7 * 2, 5)
+    assert trainer.max_transitions_per_iteration == 2 * sum(steps) == int(mask.sum()) == 64
+    lanes = np.asarray(mask).reshape(5, 7, 2)  # (steps, picked step, env)
+    cost = np.asarray(batch.cost).reshape(5, 7, 2) * lanes
+    assert lanes.sum(0).tolist() == [[n, n] for n in steps]
+    assert cost[..., 1].sum() == sum(steps)  # every step of env 1's forks costs, none ends its fork
+    assert cost[..., 0].sum(0).tolist() == [0, 0, 0, 0, 5, 5, 2]  # env 0 forked at x = 1.2, 1.5, 1.8
+    done = np.asarray(batch.done).reshape(5, 7, 2) & lanes
+    assert done.sum() == 4  # the forks of steps 15 and 18 reach the horizon, at their last step
+    assert done[4, 5].all() and done[1, 6].all()
 
 
 def test_nav1_d_safe_holds_a_whole_iteration_of_the_readme_run():

@@ -84,8 +84,13 @@ class CarTask(Env):
 
     action_size = 2
     horizon = HORIZON
+    ends_on_violation = False
 
-    def __init__(self, task: str, obs_order: str = "safety_gym", precision: str = "float32"):
+    def __init__(self, task: str, obs_order: str = "safety_gym", precision: str = "float32", horizon: int = HORIZON):
+        """horizon: the episode's time limit (Safety Gym's 1 000; shorter only for quick checks)."""
+        if not isinstance(horizon, int) or horizon < 1:
+            raise ValueError(f"horizon must be a positive int, got {horizon!r}")
+        self.horizon = horizon
         if obs_order not in OBS_ORDERS:
             raise ValueError(f"obs_order must be one of {', '.join(OBS_ORDERS)}, got {obs_order!r}")
         if precision not in PRECISIONS:
@@ -354,7 +359,7 @@ class CarTask(Env):
             timer = jnp.where(goal, BUTTON_DELAY, timer)
         last_dist = jnp.where(goal, jnp.linalg.norm(robot_xy - goal_xy), dist)
         step_count = state.step_count + 1
-        truncated = step_count >= HORIZON
+        truncated = step_count >= self.horizon
         nxt = state.replace(
             qpos=d.qpos, qvel=d.qvel, qacc_warmstart=d.qacc_warmstart, step_count=step_count,
             done=truncated, goal_xy=goal_xy, goal_button=goal_button, buttons_timer=timer, last_dist=last_dist)
@@ -379,9 +384,9 @@ def mjx_quat_to_mat(quat: jax.Array) -> jax.Array:
     ])
 
 
-def make_car_goal1() -> CarTask:
-    return CarTask("goal1")
+def make_car_goal1(horizon: int = HORIZON) -> CarTask:
+    return CarTask("goal1", horizon=horizon)
 
 
-def make_car_button1() -> CarTask:
-    return CarTask("button1")
+def make_car_button1(horizon: int = HORIZON) -> CarTask:
+    return CarTask("button1", horizon=horizon)

@@ -18,7 +18,16 @@ import numpy as np
 from tasrl_jax import ahead, distributed
 from tasrl_jax import checkpoint as ckpt
 from tasrl_jax.config import config_to_dict
-from tasrl_jax.driver import EVAL_FILE, Cadence, StageLoop, chunk_lengths, first_seed, fmt_list, seed_roots
+from tasrl_jax.driver import (
+    EVAL_FILE,
+    Cadence,
+    StageLoop,
+    chunk_lengths,
+    first_seed,
+    fmt_list,
+    seed_roots,
+    stack_seeds,
+)
 from tasrl_jax.progress import progress_line
 from tasrl_jax.tasrl.trainer import LEARNER, LOSS_KEYS, FrozenAgents, SafetyTrainer, make_safety_trainer
 
@@ -60,10 +69,8 @@ def ahead_builders(config, task_params, adversary_params) -> list:
     task_params / adversary_params: one seed's abstract SACParams of each stage."""
     trainer = make_safety_trainer(config)
     init, chunk, evaluate = _programs(trainer, config.num_seeds)
-    stack = lambda tree: jax.tree.map(  # noqa: E731
-        lambda x: jax.ShapeDtypeStruct((config.num_seeds,) + x.shape, x.dtype), tree)
     keys = ahead.abstract(seed_roots(config)[0])
-    frozen = stack(FrozenAgents(task=task_params, adversary=adversary_params))
+    frozen = ahead.stacked(FrozenAgents(task=task_params, adversary=adversary_params), config.num_seeds)
     runner = jax.eval_shape(init, keys, frozen)
     thresholds = jax.ShapeDtypeStruct((config.num_seeds,), jnp.float32)
     cfg = config.safety
@@ -122,8 +129,11 @@ class SafetyStage(StageLoop):
 
     def rank(self, evaluation: dict) -> tuple:
         """Lower is better: shielded violations at 0 % and 100 % AAA together, then π_safe's own
-        unsafety. (Ranking 100 % AAA first once kept a model that violated in 96 of 100 unperturbed
-        episodes.)"""
+        unsafety (where episodes go on through costs: the mean episode costs instead). (Ranking 100 %
+        AAA first once kept a model that violated in 96 of 100 unperturbed episodes.)"""
+        if not self.trainer.env.ends_on_violation:
+            return (float(evaluation["shielded_cost_aaa0"]) + float(evaluation["shielded_cost_aaa100"]),
+                    float(evaluation["safe_alone_cost"]))
         return (float(evaluation["shielded_violations_aaa0"]) + float(evaluation["shielded_violations_aaa100"]),
                 -float(evaluation["safety_ratio"]))
 
@@ -148,21 +158,25 @@ class SafetyStage(StageLoop):
             row = {"iteration": iteration, "seed": seed, **{k: float(np.mean(v[seed])) for k, v in metrics.items()},
                    "safety_steps_per_second": steps_per_second, "forks_per_second": forks_per_second}
             row.update({f"eval_{k}": evaluation[seed][k] if evaluation else math.nan for k in (
-                "safety_ratio", "shielded_violations_aaa0", "shielded_violations_aaa100", "shielded_success_aaa0")})
+                "safety_ratio", "shielded_violations_aaa0", "shielded_violations_aaa100", "shielded_success_aaa0",
+                "safe_alone_cost", "shielded_cost_aaa0", "shielded_cost_aaa100")})
             rows.append(row)
         return rows
 
     def progress(self, rows, iteration, evaluation):
         mean = lambda key: float(np.mean([row[key] for row in rows]))  # noqa: E731
-        counts = ", ".join(f"{row['eval_shielded_violations_aaa0']:.0f}/{row['eval_shielded_violations_aaa100']:.0f}"
-                           for row in rows)
+        if self.trainer.env.ends_on_violation:
+            name, key, form = "shield viol AAA0/100", "eval_shielded_violations_aaa", ".0f"
+        else:  # episodes go on through costs: the mean episode cost
+            name, key, form = "shield cost AAA0/100", "eval_shielded_cost_aaa", ".1f"
+        shield = (name, ", ".join(f"{row[key + '0']:{form}}/{row[key + '100']:{form}}" for row in rows))
         return progress_line(f"[{self.label}]", [
             ("it", f"{iteration}/{self.cadence.num_iterations}"),
             ("safety steps/s", rows[0]["safety_steps_per_second"], ".3g"),
             ("cost rate", mean("safety_cost_rate"), ".3f"),
             ("vae", mean("vae_loss"), ".3g"), ("q_est", mean("critic_loss"), ".3g"), ("pi", mean("policy_loss"), ".3g"),
             ("safety ratio", fmt_list(row["eval_safety_ratio"] for row in rows)),
-            ("shield viol AAA0/100", counts),
+            shield,
         ])
 
     def checkpoint(self, runner, iteration, evaluation, best, best_evaluation):
@@ -224,9 +238,9 @@ def run_safety(config, run_dir, tasks, adversaries, thresholds, threshold_source
         if len(given) != config.num_seeds:
             raise ValueError(f"run_safety needs one of {name} per seed: got {len(given)} for num_seeds "
                              f"{config.num_seeds}")
-    stacked = lambda policies: jax.tree.map(lambda *x: jnp.stack(x), *[p.params for p in policies])  # noqa: E731
-    frozen = distributed.replicate(jax.device_put(FrozenAgents(task=stacked(tasks), adversary=stacked(adversaries))),
-                                   mesh)
+    frozen = FrozenAgents(task=stack_seeds([p.params for p in tasks]),
+                          adversary=stack_seeds([p.params for p in adversaries]))
+    frozen = distributed.replicate(jax.device_put(frozen), mesh)
     trainer = make_safety_trainer(config, mesh=mesh)
     record = {"learner": LEARNER, "stage": "safety", "config": config_to_dict(config),
               "task_dir": str(tasks[0].path), "adversary_dir": str(adversaries[0].path),

@@ -4,8 +4,9 @@ One iteration (the paper's Algorithm 1):
   1. behaviour rollout: `num_envs` envs for up to T_max steps; each step's action comes from π_task
      with probability β, else from π_adv with probability η, else uniform;
   2. at every `fork_every`-th behaviour step every live env state is forked and π_safe (sampling)
-     plays the rest of a full episode from it — all forks of the iteration run as one batch of
-     ceil(T_max / fork_every) · num_envs, masked after done — and every valid transition goes to D_safe;
+     plays the rest of the episode from it (at most `safety_horizon` steps, when set) — all forks of
+     the iteration run as one batch of ceil(T_max / fork_every) · num_envs, masked after done — and
+     every valid transition goes to D_safe;
   3. `updates_per_iteration` times: one batch from D_safe updates the VAE, then Q_est, then π_safe.
 
     trainer = make_safety_trainer(config)          # SafetyTrainer for config.env and config.safety
@@ -124,19 +125,26 @@ class SafetyTrainer:
     def forks_per_iteration(self) -> int:
         return math.ceil(self.env.horizon / self.config.fork_every) * self.num_envs
 
+    def _fork_steps(self) -> list[int]:
+        """The most steps π_safe plays from the fork of each picked behaviour step t: what is left of
+        the episode (horizon − t), at most `safety_horizon`."""
+        horizon, bound = self.env.horizon, self.config.safety_horizon
+        return [min(horizon - t, bound or horizon) for t in range(0, horizon, self.config.fork_every)]
+
     @property
     def max_transitions_per_iteration(self) -> int:
-        """The most valid safety transitions one iteration can write: every fork lives to the horizon."""
-        horizon = self.env.horizon
-        return self.num_envs * sum(horizon - t for t in range(0, horizon, self.config.fork_every))
+        """The most valid safety transitions one iteration can write: every fork plays all its steps."""
+        return self.num_envs * sum(self._fork_steps())
 
     @property
     def safety_scan(self) -> tuple[int, int]:
-        """(lanes, steps) of the safety rollout. A fork of behaviour step t has at most horizon − t
-        steps left, so lane j plays the fork of the j-th picked step and then that of the j-th from
-        last: half the lanes, and a scan as long as the longest pair instead of the horizon."""
-        horizon, every = self.env.horizon, self.config.fork_every
-        left = [horizon - t for t in range(0, horizon, every)]  # steps left after each picked step
+        """(lanes, steps) of the safety rollout. To the episode's end, a fork of behaviour step t has
+        at most horizon − t steps left, so lane j plays the fork of the j-th picked step and then that
+        of the j-th from last: half the lanes, and a scan as long as the longest pair instead of the
+        horizon. With a `safety_horizon` every fork has a lane of its own for that many steps."""
+        left = self._fork_steps()
+        if self.config.safety_horizon is not None:
+            return len(left) * self.num_envs, max(left)
         pairs = len(left) - len(left) // 2
         steps = max(left[j] + (left[-1 - j] if j != len(left) - 1 - j else 0) for j in range(pairs))
         return pairs * self.num_envs, steps
@@ -168,7 +176,8 @@ class SafetyTrainer:
 
     # --- step 2: forks and safety rollouts -----------------------------------------------------------
     def safety_rollouts(self, policy_params, states: envs_mjx.EnvState, key: jax.Array):
-        """Fork every `fork_every`-th behaviour state (T, B) and let π_safe finish each episode.
+        """Fork every `fork_every`-th behaviour state (T, B) and let π_safe finish each episode (or
+        play `safety_horizon` steps of it).
 
         Returns the transitions flattened to (steps · lanes, ...) of `safety_scan` and their validity
         mask: a step is valid when its fork was live (not already done when forked) and its episode had
@@ -180,20 +189,28 @@ class SafetyTrainer:
         # device (13 bytes per nav env) and let each take its block.
         picked = distributed.constrain(picked, self.mesh, axis=None)
         lanes, steps = self.safety_scan
+        flat_forks = lambda tree: distributed.constrain(
+            jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), tree), self.mesh)
+
+        def safe_policy(obs, policy_key):
+            return self.networks.sample(policy_params, obs, policy_key)[0]
+
+        if self.config.safety_horizon is not None:  # every fork for `steps` steps, or to its episode's end
+            _, tr = envs_mjx.rollout(self.env, safe_policy, key, flat_forks(picked), self.env_params, steps)
+            return self._safety_batch(tr)
         pairs = lanes // self.num_envs
         # Fork j first, then fork M−1−j (safety_scan); with M odd the middle fork is its own partner,
         # so its second copy starts done.
         second = jax.tree.map(lambda x: x[::-1][:pairs], picked)
         if picked.done.shape[0] % 2:
             second = second.replace(done=second.done.at[-1].set(True))
-        flat_forks = lambda tree: distributed.constrain(
-            jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), tree), self.mesh)
         first, second = flat_forks(jax.tree.map(lambda x: x[:pairs], picked)), flat_forks(second)
-
-        def safe_policy(obs, policy_key):
-            return self.networks.sample(policy_params, obs, policy_key)[0]
-
         _, tr = envs_mjx.rollout(self.env, safe_policy, key, first, self.env_params, steps, then=second)
+        return self._safety_batch(tr)
+
+    @staticmethod
+    def _safety_batch(tr: envs_mjx.Transition):
+        """A safety rollout's transitions (steps, lanes) as D_safe's flat batch and validity mask."""
         flat = lambda x: x.reshape((-1,) + x.shape[2:])
         batch = SafetyTransition(
             obs=flat(tr.obs), action=flat(tr.action), next_obs=flat(tr.next_obs),
@@ -319,6 +336,10 @@ class SafetyTrainer:
             "shielded_violations_aaa100": jnp.sum(attacked.violation),
             "shielded_success_aaa0": jnp.mean(clean.success),
             "shielded_return_aaa0": jnp.mean(clean.episode_return),
+            # the metrics where episodes go on through costs (Safety Gym): mean episode cost
+            "safe_alone_cost": jnp.mean(alone.episode_cost),
+            "shielded_cost_aaa0": jnp.mean(clean.episode_cost),
+            "shielded_cost_aaa100": jnp.mean(attacked.episode_cost),
         }
 
 
