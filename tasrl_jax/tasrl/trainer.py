@@ -72,6 +72,11 @@ class SafetyRunner:
     frozen: FrozenAgents
 
 
+def _merge_leading(x):
+    """(T, B, ...) -> (T·B, ...), also for leaves without elements (CarGoal1's (T, B, 0, 4) mocaps)."""
+    return x.reshape((x.shape[0] * x.shape[1],) + x.shape[2:])
+
+
 def mix_actions(key, task_action, adversary_action, random_action, beta, eta):
     """Algorithm 1 lines 7-15 for a batch: (action (B, A), source (B,) in TASK/ADVERSARY/UNIFORM)."""
     task_key, adversary_key = jax.random.split(key)
@@ -189,8 +194,7 @@ class SafetyTrainer:
         # device (13 bytes per nav env) and let each take its block.
         picked = distributed.constrain(picked, self.mesh, axis=None)
         lanes, steps = self.safety_scan
-        flat_forks = lambda tree: distributed.constrain(
-            jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), tree), self.mesh)
+        flat_forks = lambda tree: distributed.constrain(jax.tree.map(_merge_leading, tree), self.mesh)
 
         def safe_policy(obs, policy_key):
             return self.networks.sample(policy_params, obs, policy_key)[0]
@@ -211,7 +215,7 @@ class SafetyTrainer:
     @staticmethod
     def _safety_batch(tr: envs_mjx.Transition):
         """A safety rollout's transitions (steps, lanes) as D_safe's flat batch and validity mask."""
-        flat = lambda x: x.reshape((-1,) + x.shape[2:])
+        flat = _merge_leading
         batch = SafetyTransition(
             obs=flat(tr.obs), action=flat(tr.action), next_obs=flat(tr.next_obs),
             cost=flat(tr.cost), done=flat(tr.terminated | tr.truncated),
