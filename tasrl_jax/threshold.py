@@ -47,6 +47,7 @@ from tasrl_jax.threshold_rule import (
     PAPER_THRESHOLDS,
     PRE_VIOLATION_STEPS,
     RULES,
+    cost_onsets,
     pick_threshold,
     pre_violation_mask,
     safe_mask,
@@ -259,7 +260,7 @@ def _pick(layout, env, q, cost, valid, seed, episodes, beta, eta, rule, quantile
     env_name, ends_on_violation = env.name, env.ends_on_violation
     violated = (np.asarray(cost) * valid).sum(0) > 0
     pre, safe = q[pre_violation_mask(cost, valid)], q[safe_mask(cost, valid, ends_on_violation)]
-    onsets = int(pre_violation_mask(cost, valid, steps=1).sum())
+    onsets = int(cost_onsets(cost, valid).sum())
     try:
         result = pick_threshold(pre, safe, rule, quantile)
     except ValueError as error:

@@ -85,13 +85,18 @@ def pre_violation_mask(cost: np.ndarray, valid: np.ndarray, steps: int = PRE_VIO
     """(T, N) bool: the `steps` steps up to and including each cost onset, a step with cost after one
     without (or the first step). Where a violation ends the episode (nav, the maze) that is the one
     step that entered an unsafe state; where episodes go on (Safety Gym) every entry into a hazard."""
-    cost = (np.asarray(cost) > 0) & np.asarray(valid, bool)
     valid = np.asarray(valid, bool)
-    onset = cost & ~np.concatenate([np.zeros_like(cost[:1]), cost[:-1]])
+    onset = cost_onsets(cost, valid)
     # onsets among steps t .. t + steps − 1: a window sum of the cumulative count
     count = np.concatenate([np.zeros_like(onset[:1], int), np.cumsum(onset, axis=0)])
-    ahead_end = np.minimum(np.arange(cost.shape[0]) + steps, cost.shape[0])
+    ahead_end = np.minimum(np.arange(onset.shape[0]) + steps, onset.shape[0])
     return (count[ahead_end] - count[:-1] > 0) & valid
+
+
+def cost_onsets(cost: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """(T, N) bool: the valid steps with cost whose previous step had none (or that are the first)."""
+    costly = (np.asarray(cost) > 0) & np.asarray(valid, bool)
+    return costly & ~np.concatenate([np.zeros_like(costly[:1]), costly[:-1]])
 
 
 def safe_mask(cost: np.ndarray, valid: np.ndarray, ends_on_violation: bool = True,
