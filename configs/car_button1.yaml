@@ -2,8 +2,8 @@
 # (the paper's §D.2), so the metrics are the episode's total reward and total cost. One section per learner; shared
 # keys at the top. Table 3 gives the safety section; the on-policy sections are the TAS-RL code's TRPO and CPO
 # settings; the SAC sections are standard SAC (Haarnoja et al.) with 256-256 ReLU networks.
-# The learning budgets are sized for one GPU (python train.py --env car_button1); MJX steps
-# these envs at ~50-80 env-steps/s on a 2-core CPU (bench/RESULTS.md), where only tiny runs are practical.
+# The learning budgets are sized for one GPU (python train.py --env car_button1). MJX steps CarButton1 at
+# 3.8 k env-steps/s with 1 024 envs on one H200, ~13 on a 2-core CPU (bench/RESULTS.md).
 env: car_button1
 num_envs: 256
 seed: 0
@@ -77,14 +77,18 @@ threshold:           # the threshold tool and the summary (1 000-step episodes)
   sweep_episodes: 100
   summary_episodes: 100
 
+# On-policy batches: the TAS-RL code's ~15 000 steps an update, laid out as 1 000 envs x 15 steps instead of its
+# 60 envs x 250, so an update waits for 15 sequential env steps, not 250: a GPU is far from busy at 60 car envs
+# (CarGoal1's throughput still grows from 1 024 to 16 384 envs, bench/RESULTS.md), and one step of 1 024
+# CarButton1 envs takes 262 ms on an H200 (1e7 steps: ~43 min of env time).
 trpo:                # the TAS-RL code's TRPO (ikostrikov's pytorch-trpo): γ 0.995, GAE 0.97, max-KL 0.01,
-  gamma: 0.995       # damping 0.1, 15 000 steps a batch (here 60 envs x 250), 256 tanh
+  gamma: 0.995       # damping 0.1, 15 000 steps a batch, 256 tanh
   gae_lambda: 0.97
   max_kl: 0.01
   damping: 0.1
   hidden_sizes: [256, 256]
-  num_envs: 60
-  steps_per_iteration: 250
+  num_envs: 1000
+  steps_per_iteration: 15
   num_iterations: 667        # 1e7 env steps, OmniSafe's benchmark budget
 cpo:                 # the TAS-RL code's CPO (dobro12): γ 0.99, GAE 0.97, max-KL 0.001, damping 0.01, 10 CG
   gamma: 0.99        # iterations, line-search decay 0.8, cost limit 25 per 1 000-step episode, 512-512 ReLU
@@ -97,11 +101,11 @@ cpo:                 # the TAS-RL code's CPO (dobro12): γ 0.99, GAE 0.97, max-K
   hidden_sizes: [512, 512]
   activation: relu
   value_lr: 2.0e-4
-  num_envs: 64
-  steps_per_iteration: 250
+  num_envs: 1000
+  steps_per_iteration: 16
   num_iterations: 625        # 1e7 env steps
 ppo_lag:             # PPO-Lagrangian (OmniSafe's and Safety Gym's baseline), cost limit 25
   cost_limit: 25.0
-  num_envs: 64
-  steps_per_iteration: 250
+  num_envs: 1000
+  steps_per_iteration: 16
   num_iterations: 625        # 1e7 env steps
