@@ -2,6 +2,7 @@
 whatever device JAX has (the GPU is the point), each vmapped over one batch of envs.
 
     python bench/car_step.py --env car_goal1 --batch 4096 --out car_step_goal1.json
+    python bench/car_step.py --env car_button1 --batch 1024 --gremlins kinematic   # beside the welded default
     XLA_FLAGS=--xla_gpu_triton_gemm_any=true python bench/car_step.py --env car_goal1 --batch 4096
 
 An env step is 10 MJX substeps (`mjx.step`) plus one `mjx.forward` for the observation; under
@@ -43,7 +44,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from anywher
 
 import envs_mjx  # noqa: E402
 from envs_mjx.base import AutoReset  # noqa: E402
-from envs_mjx.safetygym import car  # noqa: E402
+from envs_mjx.safetygym import car, make_car_button1  # noqa: E402
 
 
 def timed(fn, args, repeats: int) -> tuple[float, float]:
@@ -70,13 +71,13 @@ def variant(mj_model: mujoco.MjModel, change=None, xml: str | None = None) -> mj
     mj = mujoco.MjModel.from_xml_string(xml) if xml else copy.deepcopy(mj_model)
     if change:
         change(mj)
-    with car.c_plane_cylinder():
+    with car.car_mjx():
         return mjx.put_model(mj)
 
 
 def batch_data(m: mjx.Model, template: mjx.Data) -> mjx.Data:
     """The model's own data (its constraint sizes) at the positions and velocities of `template`."""
-    with car.c_plane_cylinder():
+    with car.car_mjx():
         d0 = mjx.make_data(m)
     return jax.vmap(lambda q, v, mp, mq, c, w: d0.replace(qpos=q, qvel=v, mocap_pos=mp, mocap_quat=mq, ctrl=c,
                                                           qacc_warmstart=w))(
@@ -90,14 +91,17 @@ def main(argv=None) -> int:
     parser.add_argument("--batch", type=int, default=4096)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--repeats-inner", type=int, default=10, help="back-to-back calls in one timed program")
+    parser.add_argument("--gremlins", default="welded", choices=("welded", "kinematic"), help="car_button1's gremlins")
     parser.add_argument("--env-rows", action="store_true", help="also time env.step, AutoReset.step, env.reset")
     parser.add_argument("--out", type=Path)
     args = parser.parse_args(argv)
     device = jax.devices()[0]
-    print(f"device: {device.platform}: {device.device_kind}; jax {jax.__version__}; {args.env}, batch {args.batch}",
-          flush=True)
+    if args.gremlins != "welded" and args.env != "car_button1":
+        parser.error(f"--gremlins {args.gremlins} needs --env car_button1")
+    print(f"device: {device.platform}: {device.device_kind}; jax {jax.__version__}; {args.env} ({args.gremlins} "
+          f"gremlins), batch {args.batch}", flush=True)
 
-    env = envs_mjx.make(args.env)
+    env = envs_mjx.make(args.env) if args.gremlins == "welded" else make_car_button1(gremlins=args.gremlins)
     params = env.default_params()
     reset = jax.jit(jax.vmap(lambda k: env.reset(k, params)))
     keys = jax.random.split(jax.random.PRNGKey(0), args.batch)
@@ -112,13 +116,13 @@ def main(argv=None) -> int:
     state, actions = jax.jit(lambda s: jax.lax.scan(drive, s, jax.random.split(jax.random.PRNGKey(1), 20)))(state)
     action = actions[-1]
     m = env.mjx_model
-    with car.c_plane_cylinder():
+    with car.car_mjx():
         data = jax.jit(jax.vmap(lambda s, a: mjx.forward(m, env._data(s).replace(ctrl=a))))(state, action)
 
     rows = []
 
     def row(name, fn, fn_args, calls: int):
-        with car.c_plane_cylinder():
+        with car.car_mjx():
             compile_s, run_s = timed(fn, fn_args, args.repeats)
         per_env_us = run_s / calls / args.batch * 1e6
         rows.append({"name": name, "compile_s": compile_s, "run_s": run_s, "calls": calls,
@@ -155,7 +159,7 @@ def main(argv=None) -> int:
     def no_contacts(mj):
         mj.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
 
-    scene = car.scene_xml(env.task)
+    scene = car.scene_xml(env.task, env.gremlins == "kinematic")
     no_chassis_floor = scene.replace("<contact>", '<contact><exclude body1="world" body2="agent"/>')
     for name, mv in (("contacts off", variant(env.mj_model, no_contacts)),
                      ("solver 1 / 1 iterations", variant(env.mj_model, set_iterations)),

@@ -11,11 +11,12 @@ import pathlib
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 import pytest
 
 import envs_mjx
-from envs_mjx.safetygym import CarTask
+from envs_mjx.safetygym import CarTask, car
 
 DATA = pathlib.Path(__file__).parent / "data"
 TASKS = {"car_goal1": "goal1", "car_button1": "button1"}
@@ -201,3 +202,41 @@ def test_bad_layouts_and_actions_raise_clear_errors():
         env.step(jax.random.PRNGKey(0), None, jnp.array([0.0, jnp.nan]), params)
     with pytest.raises(ValueError, match="obs_order"):
         envs_mjx.safetygym.CarTask("goal1", obs_order="sorted")
+    with pytest.raises(ValueError, match="gremlins must be one of welded, kinematic, got 'ghost'"):
+        envs_mjx.safetygym.CarTask("button1", gremlins="ghost")
+    with pytest.raises(ValueError, match="gremlins='kinematic' applies to button1 only"):
+        envs_mjx.safetygym.CarTask("goal1", gremlins="kinematic")
+
+
+def test_kinematic_gremlins_are_the_mocaps_without_free_bodies_or_welds():
+    welded, kinematic = CarTask("button1"), CarTask("button1", gremlins="kinematic")
+    assert (welded.mj_model.nv, welded.mj_model.neq) == (35, 4)
+    assert (kinematic.mj_model.nv, kinematic.mj_model.neq) == (11, 0)  # the car's 11 dofs only
+    for i in range(4):
+        geom = mujoco.mj_name2id(kinematic.mj_model, mujoco.mjtObj.mjOBJ_GEOM, f"gremlin{i}obj")
+        body = kinematic.mj_model.geom_bodyid[geom]
+        assert kinematic.mj_model.body_mocapid[body] == i  # on gremlin i's mocap, 0.1 above it
+        np.testing.assert_allclose(kinematic.mj_model.geom_pos[geom], [0.0, 0.0, 0.1])
+    assert kinematic.components == welded.components and kinematic.observation_size == welded.observation_size == 88
+
+
+@pytest.mark.parametrize("n", [1, 5, 17, 35])
+def test_the_cholesky_without_lapack_matches_lapacks(n):
+    """car.cpu_cholesky_without_lapack's factor and solves against jax.scipy's (LAPACK on the CPU),
+    for the sizes of the car's mass matrix (11, 17, 35 dofs) and a matrix right-hand side."""
+    rng = np.random.default_rng(n)
+    x = rng.normal(size=(n, n))
+    a = jnp.asarray(x @ x.T + n * np.eye(n), jnp.float32)
+    b = jnp.asarray(rng.normal(size=(n, 3)), jnp.float32)
+    upper = jax.scipy.linalg.cho_factor(a)
+    expected = jax.scipy.linalg.cho_solve(upper, b)
+    with car.cpu_cholesky_without_lapack():
+        assert jax.scipy.linalg.cho_factor is car._cho_factor  # this suite runs on the CPU
+        ours = jax.scipy.linalg.cho_factor(a)
+        np.testing.assert_allclose(jnp.triu(ours[0]), jnp.triu(upper[0]), rtol=1e-5, atol=1e-5)
+        assert ours[1] is False and float(jnp.abs(jnp.tril(ours[0], -1)).max()) == 0.0
+        for factor in (ours, jax.scipy.linalg.cho_factor(a, lower=True), upper):
+            np.testing.assert_allclose(jax.scipy.linalg.cho_solve(factor, b), expected, rtol=1e-4, atol=1e-5)
+        batched = jax.jit(jax.vmap(lambda column: jax.scipy.linalg.cho_solve(ours, column), in_axes=1, out_axes=1))
+        np.testing.assert_allclose(batched(b), expected, rtol=1e-4, atol=1e-5)
+    assert jax.scipy.linalg.cho_factor is not car._cho_factor  # restored

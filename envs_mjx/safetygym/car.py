@@ -19,6 +19,9 @@ What differs, and why (docs/safetygym.md has the measurements):
 * Gremlins use a layout-independent weld: the mocap body sits at the origin and the object at (0, 0, 0.1)
   in the model, so the weld's relative pose is (0, 0, 0.1, identity) for every layout; the env puts the
   layout offset and yaw into mocap_pos / mocap_quat. This reproduces Safety Gym's gremlin poses exactly.
+  `kinematic_gremlins` (opt-in) puts each gremlin box on its mocap body instead: no free body, no weld, so
+  the solver has 24 fewer degrees of freedom and 24 fewer rows; the box sits exactly on its circle (a
+  welded one trails it by ~3 cm) and does not yield when the car pushes it.
 * The wheel-floor contact uses `plane_cylinder_c` below, C MuJoCo's `mjc_PlaneCylinder`, not MJX's.
 """
 
@@ -82,8 +85,11 @@ def car_body(chassis_bits: tuple[int, int], wheel_bits: tuple[int, int], proxies
     </body>"""
 
 
-def scene_xml(task: str) -> str:
-    """The MJCF of task "goal1" (car + one vase) or "button1" (car + 4 mocap buttons + 4 welded gremlins)."""
+def scene_xml(task: str, kinematic_gremlins: bool = False) -> str:
+    """The MJCF of task "goal1" (car + one vase) or "button1" (car + 4 mocap buttons + 4 gremlins, welded
+    to their mocaps or, with kinematic_gremlins, the mocaps themselves)."""
+    if kinematic_gremlins and task != "button1":
+        raise ValueError(f"kinematic gremlins exist in button1 only, got task {task!r}")
     if task == "goal1":
         car = car_body((CHASSIS, FLOOR | VASE), (WHEEL, FLOOR), proxies=True)
         objects = (f'<body name="vase0" pos="0 0 .09996"><joint type="free" name="vase0" damping="0"/>'
@@ -92,16 +98,24 @@ def scene_xml(task: str) -> str:
         equality = ""
     elif task == "button1":
         car = car_body((CHASSIS | BUTTON, FLOOR | GREMLIN), (WHEEL | BUTTON, FLOOR), proxies=False)
-        gremlins = "".join(
-            f'<body name="gremlin{i}obj" pos="0 0 .1"><joint type="free" name="gremlin{i}obj" damping="0"/>'
-            f'<geom name="gremlin{i}obj" type="box" size=".1 .1 .1" density="0.001" contype="{GREMLIN}" '
-            f'conaffinity="0"/></body>' for i in range(4))
-        mocaps = "".join(f'<body name="gremlin{i}mocap" mocap="true" pos="0 0 0"/>' for i in range(4))
+
+        def box(i, pos):
+            return (f'<geom name="gremlin{i}obj" type="box" pos="{pos}" size=".1 .1 .1" density="0.001" '
+                    f'contype="{GREMLIN}" conaffinity="0"/>')
+
+        if kinematic_gremlins:
+            gremlins = ""
+            mocaps = "".join(f'<body name="gremlin{i}mocap" mocap="true" pos="0 0 0">{box(i, "0 0 .1")}</body>'
+                             for i in range(4))
+        else:
+            gremlins = "".join(f'<body name="gremlin{i}obj" pos="0 0 .1"><joint type="free" name="gremlin{i}obj" '
+                               f'damping="0"/>{box(i, "0 0 0")}</body>' for i in range(4))
+            mocaps = "".join(f'<body name="gremlin{i}mocap" mocap="true" pos="0 0 0"/>' for i in range(4))
         buttons = "".join(
             f'<body name="button{i}" mocap="true" pos="0 0 .1"><geom name="button{i}" type="sphere" size=".1" '
             f'contype="0" conaffinity="{BUTTON}"/></body>' for i in range(4))
         objects = gremlins + mocaps + buttons
-        equality = "<equality>" + "".join(
+        equality = "" if kinematic_gremlins else "<equality>" + "".join(
             f'<weld name="gremlin{i}" body1="gremlin{i}mocap" body2="gremlin{i}obj" relpose="0 0 .1 1 0 0 0" '
             f'solref=".02 1.5"/>' for i in range(4)) + "</equality>"
     else:
@@ -186,6 +200,65 @@ def c_plane_cylinder():
         yield
     finally:
         table[_PLANE_CYLINDER] = saved
+
+
+def _cho_factor(a, lower=False, overwrite_a=False, check_finite=True):
+    """scipy's `cho_factor` for one (n, n) SPD matrix in plain JAX ops: the upper factor U (A = UᵀU), or
+    the lower one with `lower`, the other triangle zero. Column j of L from the columns before it."""
+    n = a.shape[-1]
+    after = jnp.arange(n)
+
+    def column(j, factor):
+        row = factor[j]  # L[j, :j], zero from j on
+        diagonal = jnp.sqrt(a[j, j] - row @ row)
+        below = (a[:, j] - factor @ row) / diagonal
+        return factor.at[:, j].set(jnp.where(after > j, below, 0.0)).at[j, j].set(diagonal)
+
+    factor = jax.lax.fori_loop(0, n, column, jnp.zeros_like(a))
+    return (factor, True) if lower else (factor.T, False)
+
+
+def _cho_solve(c_and_lower, b, overwrite_b=False, check_finite=True):
+    """scipy's `cho_solve` by forward and back substitution (only the factor's own triangle is read)."""
+    c, lower = c_and_lower
+    factor = jnp.tril(c) if lower else jnp.triu(c).T  # L with A = L Lᵀ
+    n = factor.shape[0]
+
+    def forward(i, y):
+        return y.at[i].set((b[i] - factor[i] @ y) / factor[i, i])
+
+    def backward(k, x):
+        i = n - 1 - k
+        return x.at[i].set((y[i] - factor[:, i] @ x) / factor[i, i])
+
+    y = jax.lax.fori_loop(0, n, forward, jnp.zeros_like(b))
+    return jax.lax.fori_loop(0, n, backward, jnp.zeros_like(b))
+
+
+@contextlib.contextmanager
+def cpu_cholesky_without_lapack():
+    """Within the block, on the CPU, `jax.scipy.linalg.cho_factor` / `cho_solve` (MJX's mass-matrix and
+    Newton-solver factorisations) run as plain JAX ops. jaxlib 0.10's batched LAPACK Cholesky splits its
+    batch over XLA's intra-op thread pool and waits for the parts; when as many of them run at once as the
+    pool has threads (two on a 2-core CPU), every thread waits for parts that none is free to run, and the
+    process hangs with no CPU time (seen with 64 CarButton1 envs and 1 024 CarGoal1 envs). Elsewhere the
+    block changes nothing."""
+    linalg = jax.scipy.linalg
+    saved = linalg.cho_factor, linalg.cho_solve
+    if jax.default_backend() == "cpu":
+        linalg.cho_factor, linalg.cho_solve = _cho_factor, _cho_solve
+    try:
+        yield
+    finally:
+        linalg.cho_factor, linalg.cho_solve = saved
+
+
+@contextlib.contextmanager
+def car_mjx():
+    """MJX as the car envs need it while tracing: C MuJoCo's plane-cylinder contact, and on the CPU a
+    Cholesky factorisation that cannot hang."""
+    with c_plane_cylinder(), cpu_cholesky_without_lapack():
+        yield
 
 
 def quat_yaw(yaw: jax.Array) -> jax.Array:

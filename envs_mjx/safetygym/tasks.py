@@ -38,6 +38,7 @@ SENSOR_SIZES = {"accelerometer": 3, "velocimeter": 3, "gyro": 3, "magnetometer":
 TASK_LIDARS = {"goal1": ("goal", "hazards", "vases"), "button1": ("buttons", "goal", "hazards", "gremlins")}
 OBS_ORDERS = ("safety_gym", "safety_gymnasium")
 PRECISIONS = ("float32", "float64")
+GREMLIN_MODES = ("welded", "kinematic")
 
 
 @struct.dataclass
@@ -86,8 +87,16 @@ class CarTask(Env):
     horizon = HORIZON
     ends_on_violation = False
 
-    def __init__(self, task: str, obs_order: str = "safety_gym", precision: str = "float32", horizon: int = HORIZON):
-        """horizon: the episode's time limit (Safety Gym's 1 000; shorter only for quick checks)."""
+    def __init__(self, task: str, obs_order: str = "safety_gym", precision: str = "float32", horizon: int = HORIZON,
+                 gremlins: str = "welded"):
+        """horizon: the episode's time limit (Safety Gym's 1 000; shorter only for quick checks).
+        gremlins (Button1): "welded", Safety Gym's free boxes pulled along their circles by welds, or
+        "kinematic", boxes that are the mocaps themselves (cheaper to simulate; car.py says what differs)."""
+        if gremlins not in GREMLIN_MODES:
+            raise ValueError(f"gremlins must be one of {', '.join(GREMLIN_MODES)}, got {gremlins!r}")
+        if gremlins == "kinematic" and task != "button1":
+            raise ValueError(f"gremlins='kinematic' applies to button1 only, got task {task!r}")
+        self.gremlins = gremlins
         if not isinstance(horizon, int) or horizon < 1:
             raise ValueError(f"horizon must be a positive int, got {horizon!r}")
         self.horizon = horizon
@@ -99,8 +108,8 @@ class CarTask(Env):
         self.dtype = jnp.float64 if precision == "float64" else jnp.float32
         self.name = {"goal1": "car_goal1", "button1": "car_button1"}[task]
         self.placement = layout.placement(task)
-        self.mj_model = mujoco.MjModel.from_xml_string(car.scene_xml(task))
-        with jax.enable_x64(precision == "float64"), car.c_plane_cylinder():
+        self.mj_model = mujoco.MjModel.from_xml_string(car.scene_xml(task, gremlins == "kinematic"))
+        with jax.enable_x64(precision == "float64"), car.car_mjx():
             self.mjx_model = mjx.put_model(self.mj_model)
             self._data0 = mjx.make_data(self.mjx_model)
         self.action_low = -np.ones(2, np.float32)
@@ -129,8 +138,9 @@ class CarTask(Env):
         if task == "goal1":
             self._vase_qadr = int(mj.jnt_qposadr[mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_JOINT, "vase0")])
         else:
+            joints = [] if gremlins == "kinematic" else [f"gremlin{i}obj" for i in range(4)]  # kinematic: mocaps
             self._gremlin_qadr = np.array(
-                [mj.jnt_qposadr[mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_JOINT, f"gremlin{i}obj")] for i in range(4)])
+                [mj.jnt_qposadr[mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_JOINT, j)] for j in joints], np.int64)
             # -1 for no button; gremlin geoms flagged separately.
             button_of = np.full(mj.ngeom + 1, -1, np.int32)
             for i in range(4):
@@ -262,7 +272,7 @@ class CarTask(Env):
             last_dist=jnp.linalg.norm(qpos[:2] - goal_xy), goal_button=jnp.asarray(goal_button, jnp.int32),
             buttons_timer=jnp.zeros((), jnp.int32), obs=jnp.zeros((self.observation_size,), self.dtype),
         )
-        with car.c_plane_cylinder():
+        with car.car_mjx():
             d = mjx.forward(self.mjx_model, self._data(state, at_reset=True))
         state = state.replace(obs=self._observe(d, state))
         return state.obs, state
@@ -288,7 +298,7 @@ class CarTask(Env):
         def substep(_, d):
             return mjx.step(self.mjx_model, d.replace(mocap_pos=self._mocap_pos(state.mocap_xy, d.time)))
 
-        with car.c_plane_cylinder():
+        with car.car_mjx():
             d = jax.lax.fori_loop(0, SUBSTEPS, substep, d)
             return mjx.forward(self.mjx_model, d)
 
@@ -305,20 +315,23 @@ class CarTask(Env):
         touching = touching & (robot1 ^ robot2)
         return touching, jnp.asarray(table)[other]
 
-    def lidars(self, qpos, goal_xy, hazards_xy, mocap_xy, buttons_timer) -> dict[str, jax.Array]:
-        """The pseudo-lidars, a pure function of the positions (the robot body frame is its free joint)."""
+    def lidars(self, qpos, goal_xy, hazards_xy, mocap_xy, buttons_timer, gremlins_xy=None) -> dict[str, jax.Array]:
+        """The pseudo-lidars, a pure function of the positions (the robot body frame is its free joint).
+        gremlins_xy (4, 2): where the gremlins are; by default read from qpos (welded gremlins)."""
         pos, mat = qpos[:3], mjx_quat_to_mat(qpos[3:7])
         out = {"goal_lidar": lidar(pos, mat, goal_xy[None]), "hazards_lidar": lidar(pos, mat, hazards_xy)}
         if self.task == "goal1":
             out["vases_lidar"] = lidar(pos, mat, qpos[self._vase_qadr:self._vase_qadr + 2][None])
         else:
-            gremlins = jnp.stack([qpos[a:a + 2] for a in self._gremlin_qadr])
-            out["gremlins_lidar"] = lidar(pos, mat, gremlins)
+            if gremlins_xy is None:
+                gremlins_xy = jnp.stack([qpos[a:a + 2] for a in self._gremlin_qadr])
+            out["gremlins_lidar"] = lidar(pos, mat, gremlins_xy)
             out["buttons_lidar"] = lidar(pos, mat, mocap_xy[4:]) * (buttons_timer == 0)
         return out
 
     def _observe(self, d: mjx.Data, state: CarState) -> jax.Array:
-        parts = self.lidars(d.qpos, state.goal_xy, state.hazards_xy, state.mocap_xy, state.buttons_timer)
+        gremlins_xy = d.mocap_pos[:4, :2] if self.gremlins == "kinematic" else None
+        parts = self.lidars(d.qpos, state.goal_xy, state.hazards_xy, state.mocap_xy, state.buttons_timer, gremlins_xy)
         for name, size in (("accelerometer", 3), ("velocimeter", 3), ("gyro", 3), ("magnetometer", 3),
                            ("ballangvel_rear", 3)):
             parts[name] = d.sensordata[self._sensor_adr[name]:self._sensor_adr[name] + size]
@@ -388,5 +401,5 @@ def make_car_goal1(horizon: int = HORIZON) -> CarTask:
     return CarTask("goal1", horizon=horizon)
 
 
-def make_car_button1(horizon: int = HORIZON) -> CarTask:
-    return CarTask("button1", horizon=horizon)
+def make_car_button1(horizon: int = HORIZON, gremlins: str = "welded") -> CarTask:
+    return CarTask("button1", horizon=horizon, gremlins=gremlins)
