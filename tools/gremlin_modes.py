@@ -3,6 +3,7 @@ layouts and held-random action streams through both, then where the gremlins are
 how often it comes near a gremlin and what it costs, and the wall time of each.
 
     python tools/gremlin_modes.py --envs 16 --steps 300
+    python tools/gremlin_modes.py --envs 4 --steps 150      # the run times
 
 Actions are uniform in [-1, 1]², held for 10 steps (the recorded streams' kind). A welded gremlin's
 position is its free body's; a kinematic one's is its mocap, on the circle of radius 0.35 about its layout
@@ -29,7 +30,8 @@ NEAR = 0.3
 
 
 def rollout(mode: str, envs: int, steps: int, seed: int):
-    """(robot xy (T, B, 2), cost (T, B), gremlin xy (T, B, 4, 2), nearest-gremlin distance (T, B)), seconds."""
+    """(robot xy (T, B, 2), cost (T, B), gremlin xy (T, B, 4, 2), nearest-gremlin distance (T, B)),
+    (compile s, run s)."""
     env = make_car_button1(gremlins=mode)
     params = env.default_params()
     dt = SUBSTEPS * env.mj_model.opt.timestep
@@ -56,8 +58,11 @@ def rollout(mode: str, envs: int, steps: int, seed: int):
         return jax.lax.scan(body, state, jnp.arange(steps))[1]
 
     start = time.perf_counter()
-    out = jax.block_until_ready(jax.jit(run)(reset_key))
-    return [np.asarray(x) for x in out], time.perf_counter() - start
+    compiled = jax.jit(run).lower(reset_key).compile()
+    compile_s = time.perf_counter() - start
+    start = time.perf_counter()
+    out = jax.block_until_ready(compiled(reset_key))
+    return [np.asarray(x) for x in out], (compile_s, time.perf_counter() - start)
 
 
 def main(argv=None) -> int:
@@ -80,7 +85,7 @@ def main(argv=None) -> int:
         close = near < NEAR
         print(f"{name:9s}: cost rate {cost.mean():.4f}; steps near a gremlin {close.mean():.4f}, "
               f"cost rate there {cost[close].mean() if close.any() else float('nan'):.3f}")
-    print(f"wall (compile included): welded {w_s:.0f} s, kinematic {k_s:.0f} s")
+    print(f"compile / run: welded {w_s[0]:.0f} / {w_s[1]:.1f} s, kinematic {k_s[0]:.0f} / {k_s[1]:.1f} s")
     return 0
 
 
