@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import functools
 import json
 import statistics
 import sys
@@ -134,22 +135,16 @@ def main(argv=None) -> int:
     step_keys = jax.random.split(jax.random.PRNGKey(2), args.batch)
     row("mjx.step", repeated(lambda d: mjx.step(m, d), k), (data,), k)
 
-    def smooth_part(d):
-        d = smooth.kinematics(m, d)
-        d = smooth.com_pos(m, d)
-        d = smooth.crb(m, d)
-        return smooth.factor_m(m, d)
+    def chain(*parts):
+        """d -> parts applied in order, each as part(m, d)."""
+        return lambda d: functools.reduce(lambda x, part: part(m, x), parts, d)
 
-    row("  smooth (kinematics, com_pos, crb, factor_m)", repeated(smooth_part, k), (data,), k)
+    row("  smooth (kinematics, com_pos, crb, factor_m)",
+        repeated(chain(smooth.kinematics, smooth.com_pos, smooth.crb, smooth.factor_m), k), (data,), k)
     row("  collision", repeated(lambda d: collision_driver.collision(m, d), k), (data,), k)
     row("  make_constraint", repeated(lambda d: constraint.make_constraint(m, d), k), (data,), k)
-
-    def dynamics(d):
-        d = forward.fwd_velocity(m, d)
-        d = forward.fwd_actuation(m, d)
-        return forward.fwd_acceleration(m, d)
-
-    row("  velocity + actuation + acceleration", repeated(dynamics, k), (data,), k)
+    row("  velocity + actuation + acceleration",
+        repeated(chain(forward.fwd_velocity, forward.fwd_actuation, forward.fwd_acceleration), k), (data,), k)
     row("  solver.solve", repeated(lambda d: solver.solve(m, d), k), (data,), k)
     row("mjx.forward", repeated(lambda d: mjx.forward(m, d), k), (data,), k)
 
