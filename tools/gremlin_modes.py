@@ -24,7 +24,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from anywhere without installing
 
 from envs_mjx.safetygym import make_car_button1  # noqa: E402
-from envs_mjx.safetygym.tasks import GREMLIN_TRAVEL, SUBSTEPS  # noqa: E402
+from envs_mjx.safetygym.tasks import SUBSTEPS  # noqa: E402
 
 NEAR = 0.3
 
@@ -40,7 +40,7 @@ def rollout(mode: str, envs: int, steps: int, seed: int):
         if mode == "welded":
             return jnp.stack([state.qpos[:, a:a + 2] for a in env._gremlin_qadr], 1)
         t = state.step_count.astype(jnp.float32) * dt - env.mj_model.opt.timestep  # the last substep's mocaps
-        return state.mocap_xy[:, :4] + GREMLIN_TRAVEL * jnp.stack([jnp.sin(t), jnp.cos(t)], -1)[:, None]
+        return jax.vmap(env._mocap_pos)(state.mocap_xy, t)[:, :4, :2]
 
     reset_key, action_key, step_key = (jax.random.PRNGKey(seed + i) for i in range(3))
 
