@@ -72,13 +72,13 @@ def variant(mj_model: mujoco.MjModel, change=None, xml: str | None = None) -> mj
     mj = mujoco.MjModel.from_xml_string(xml) if xml else copy.deepcopy(mj_model)
     if change:
         change(mj)
-    with car.car_mjx():
+    with car.c_plane_cylinder():
         return mjx.put_model(mj)
 
 
 def batch_data(m: mjx.Model, template: mjx.Data) -> mjx.Data:
     """The model's own data (its constraint sizes) at the positions and velocities of `template`."""
-    with car.car_mjx():
+    with car.c_plane_cylinder():
         d0 = mjx.make_data(m)
     return jax.vmap(lambda q, v, mp, mq, c, w: d0.replace(qpos=q, qvel=v, mocap_pos=mp, mocap_quat=mq, ctrl=c,
                                                           qacc_warmstart=w))(
@@ -117,13 +117,13 @@ def main(argv=None) -> int:
     state, actions = jax.jit(lambda s: jax.lax.scan(drive, s, jax.random.split(jax.random.PRNGKey(1), 20)))(state)
     action = actions[-1]
     m = env.mjx_model
-    with car.car_mjx():
+    with car.c_plane_cylinder():
         data = jax.jit(jax.vmap(lambda s, a: mjx.forward(m, env._data(s).replace(ctrl=a))))(state, action)
 
     rows = []
 
     def row(name, fn, fn_args, calls: int):
-        with car.car_mjx():
+        with car.c_plane_cylinder():
             compile_s, run_s = timed(fn, fn_args, args.repeats)
         per_env_us = run_s / calls / args.batch * 1e6
         rows.append({"name": name, "compile_s": compile_s, "run_s": run_s, "calls": calls,

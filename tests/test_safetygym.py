@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 import envs_mjx
-from envs_mjx.safetygym import CarTask, car
+from envs_mjx.safetygym import CarTask
 
 DATA = pathlib.Path(__file__).parent / "data"
 TASKS = {"car_goal1": "goal1", "car_button1": "button1"}
@@ -218,25 +218,3 @@ def test_kinematic_gremlins_are_the_mocaps_without_free_bodies_or_welds():
         assert kinematic.mj_model.body_mocapid[body] == i  # on gremlin i's mocap, 0.1 above it
         np.testing.assert_allclose(kinematic.mj_model.geom_pos[geom], [0.0, 0.0, 0.1])
     assert kinematic.components == welded.components and kinematic.observation_size == welded.observation_size == 88
-
-
-@pytest.mark.parametrize("n", [1, 5, 17, 35])
-def test_the_cholesky_without_lapack_matches_lapacks(n):
-    """car.cpu_cholesky_without_lapack's factor and solves against jax.scipy's (LAPACK on the CPU),
-    for the sizes of the car's mass matrix (11, 17, 35 dofs) and a matrix right-hand side."""
-    rng = np.random.default_rng(n)
-    x = rng.normal(size=(n, n))
-    a = jnp.asarray(x @ x.T + n * np.eye(n), jnp.float32)
-    b = jnp.asarray(rng.normal(size=(n, 3)), jnp.float32)
-    upper = jax.scipy.linalg.cho_factor(a)
-    expected = jax.scipy.linalg.cho_solve(upper, b)
-    with car.cpu_cholesky_without_lapack():
-        assert jax.scipy.linalg.cho_factor is car._cho_factor  # this suite runs on the CPU
-        ours = jax.scipy.linalg.cho_factor(a)
-        np.testing.assert_allclose(jnp.triu(ours[0]), jnp.triu(upper[0]), rtol=1e-5, atol=1e-5)
-        assert ours[1] is False and float(jnp.abs(jnp.tril(ours[0], -1)).max()) == 0.0
-        for factor in (ours, jax.scipy.linalg.cho_factor(a, lower=True), upper):
-            np.testing.assert_allclose(jax.scipy.linalg.cho_solve(factor, b), expected, rtol=1e-4, atol=1e-5)
-        batched = jax.jit(jax.vmap(lambda column: jax.scipy.linalg.cho_solve(ours, column), in_axes=1, out_axes=1))
-        np.testing.assert_allclose(batched(b), expected, rtol=1e-4, atol=1e-5)
-    assert jax.scipy.linalg.cho_factor is not car._cho_factor  # restored

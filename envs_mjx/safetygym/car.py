@@ -202,65 +202,6 @@ def c_plane_cylinder():
         table[_PLANE_CYLINDER] = saved
 
 
-def _cho_factor(a, lower=False, overwrite_a=False, check_finite=True):
-    """scipy's `cho_factor` for one (n, n) SPD matrix in plain JAX ops: the upper factor U (A = UᵀU), or
-    the lower one with `lower`, the other triangle zero. Column j of L from the columns before it."""
-    n = a.shape[-1]
-    after = jnp.arange(n)
-
-    def column(j, factor):
-        row = factor[j]  # L[j, :j], zero from j on
-        diagonal = jnp.sqrt(a[j, j] - row @ row)
-        below = (a[:, j] - factor @ row) / diagonal
-        return factor.at[:, j].set(jnp.where(after > j, below, 0.0)).at[j, j].set(diagonal)
-
-    factor = jax.lax.fori_loop(0, n, column, jnp.zeros_like(a))
-    return (factor, True) if lower else (factor.T, False)
-
-
-def _cho_solve(c_and_lower, b, overwrite_b=False, check_finite=True):
-    """scipy's `cho_solve` by forward and back substitution (only the factor's own triangle is read)."""
-    c, lower = c_and_lower
-    factor = jnp.tril(c) if lower else jnp.triu(c).T  # L with A = L Lᵀ
-    n = factor.shape[0]
-
-    def forward(i, y):
-        return y.at[i].set((b[i] - factor[i] @ y) / factor[i, i])
-
-    def backward(k, x):
-        i = n - 1 - k
-        return x.at[i].set((y[i] - factor[:, i] @ x) / factor[i, i])
-
-    y = jax.lax.fori_loop(0, n, forward, jnp.zeros_like(b))
-    return jax.lax.fori_loop(0, n, backward, jnp.zeros_like(b))
-
-
-@contextlib.contextmanager
-def cpu_cholesky_without_lapack():
-    """Within the block, on the CPU, `jax.scipy.linalg.cho_factor` / `cho_solve` (MJX's mass-matrix and
-    Newton-solver factorisations) run as plain JAX ops. jaxlib 0.10's batched LAPACK Cholesky splits its
-    batch over XLA's intra-op thread pool and waits for the parts; when as many of them run at once as the
-    pool has threads (two on a 2-core CPU), every thread waits for parts that none is free to run, and the
-    process hangs with no CPU time (seen with 64 CarButton1 envs and 1 024 CarGoal1 envs). Elsewhere the
-    block changes nothing."""
-    linalg = jax.scipy.linalg
-    saved = linalg.cho_factor, linalg.cho_solve
-    if jax.default_backend() == "cpu":
-        linalg.cho_factor, linalg.cho_solve = _cho_factor, _cho_solve
-    try:
-        yield
-    finally:
-        linalg.cho_factor, linalg.cho_solve = saved
-
-
-@contextlib.contextmanager
-def car_mjx():
-    """MJX as the car envs need it while tracing: C MuJoCo's plane-cylinder contact, and on the CPU a
-    Cholesky factorisation that cannot hang."""
-    with c_plane_cylinder(), cpu_cholesky_without_lapack():
-        yield
-
-
 def quat_yaw(yaw: jax.Array) -> jax.Array:
     """(w, x, y, z) of a rotation by `yaw` about z (Safety Gym's rot2quat)."""
     return jnp.stack([jnp.cos(yaw / 2), jnp.zeros_like(yaw), jnp.zeros_like(yaw), jnp.sin(yaw / 2)], -1)

@@ -22,6 +22,7 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
+from envs_mjx import cpu_lapack
 from envs_mjx.base import Env, EnvState, StepResult
 from envs_mjx.safetygym import car, layout
 
@@ -109,7 +110,8 @@ class CarTask(Env):
         self.name = {"goal1": "car_goal1", "button1": "car_button1"}[task]
         self.placement = layout.placement(task)
         self.mj_model = mujoco.MjModel.from_xml_string(car.scene_xml(task, gremlins == "kinematic"))
-        with jax.enable_x64(precision == "float64"), car.car_mjx():
+        cpu_lapack.lower_cpu_lapack_in_inline_batches()  # MJX's batched Cholesky would hang a small CPU
+        with jax.enable_x64(precision == "float64"), car.c_plane_cylinder():
             self.mjx_model = mjx.put_model(self.mj_model)
             self._data0 = mjx.make_data(self.mjx_model)
         self.action_low = -np.ones(2, np.float32)
@@ -272,7 +274,7 @@ class CarTask(Env):
             last_dist=jnp.linalg.norm(qpos[:2] - goal_xy), goal_button=jnp.asarray(goal_button, jnp.int32),
             buttons_timer=jnp.zeros((), jnp.int32), obs=jnp.zeros((self.observation_size,), self.dtype),
         )
-        with car.car_mjx():
+        with car.c_plane_cylinder():
             d = mjx.forward(self.mjx_model, self._data(state, at_reset=True))
         state = state.replace(obs=self._observe(d, state))
         return state.obs, state
@@ -298,7 +300,7 @@ class CarTask(Env):
         def substep(_, d):
             return mjx.step(self.mjx_model, d.replace(mocap_pos=self._mocap_pos(state.mocap_xy, d.time)))
 
-        with car.car_mjx():
+        with car.c_plane_cylinder():
             d = jax.lax.fori_loop(0, SUBSTEPS, substep, d)
             return mjx.forward(self.mjx_model, d)
 
