@@ -38,16 +38,16 @@ def _trsm_cost(a_shape, b_shape, *, left_side, **_):
     return rows * cols * (rows if left_side else cols)  # jaxlib's TriMatrixEquationSolver
 
 
-# primitive: (jax's CPU lowering, jaxlib's FLOP estimate per matrix from the operand shapes and params)
+# primitive: (the name of jax's CPU lowering in jax._src.lax.linalg, jaxlib's FLOP estimate per matrix)
 _LAPACK = {
-    lax_linalg.cholesky_p: (lax_linalg._cholesky_cpu_lowering, _cholesky_cost),
-    lax_linalg.triangular_solve_p: (lax_linalg._triangular_solve_cpu_lower, _trsm_cost),
+    lax_linalg.cholesky_p: ("_cholesky_cpu_lowering", _cholesky_cost),
+    lax_linalg.triangular_solve_p: ("_triangular_solve_cpu_lower", _trsm_cost),
 }
 
 
-def _looped_rule(primitive):
-    """A lowering that keeps jax's when the whole batch runs inline, else loops over inline batches."""
-    original, cost = _LAPACK[primitive]
+def _looped_rule(primitive, original, cost):
+    """A lowering that keeps jax's (`original`) when the whole batch runs inline, else loops over inline
+    batches."""
 
     def rule(ctx, *operands, **params):
         shapes = [aval.shape for aval in ctx.avals_in]
@@ -66,7 +66,12 @@ def _looped_rule(primitive):
     return rule
 
 
-def lower_cpu_lapack_in_inline_batches() -> None:
-    """Register the looped CPU lowerings (idempotent; programs compiled before keep theirs)."""
-    for primitive in _LAPACK:
-        mlir.register_lowering(primitive, _looped_rule(primitive), platform="cpu")
+def lower_cpu_lapack_in_inline_batches() -> bool:
+    """Register the looped CPU lowerings (idempotent; programs compiled before keep theirs). False, and
+    nothing changed, where this jax names its CPU lowerings otherwise (the rules are jax 0.10's)."""
+    originals = {primitive: getattr(lax_linalg, name, None) for primitive, (name, _) in _LAPACK.items()}
+    if None in originals.values():
+        return False
+    for primitive, (_, cost) in _LAPACK.items():
+        mlir.register_lowering(primitive, _looped_rule(primitive, originals[primitive], cost), platform="cpu")
+    return True

@@ -21,7 +21,7 @@ def spd(batch: int, seed: int = 0) -> jax.Array:
 
 
 def test_a_batch_over_the_threshold_loops_over_inline_batches_and_gives_lapacks_results():
-    cpu_lapack.lower_cpu_lapack_in_inline_batches()
+    assert cpu_lapack.lower_cpu_lapack_in_inline_batches()  # the pinned jax names its CPU lowerings so
     chunk = cpu_lapack.inline_batch(N**3 // 3)
     assert chunk == 13  # 13 * 14 291 FLOP < 2e5 <= 14 * 14 291
     a = spd(100)
