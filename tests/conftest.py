@@ -1,5 +1,6 @@
-"""Shared pytest options: `--runslow` enables tests marked `@pytest.mark.slow` (skipped by default); after
-each test module the compiled programs are released (tasrl_jax.driver.release_compiled)."""
+"""Shared pytest options: `--runslow` enables tests marked `@pytest.mark.slow` (skipped by default); the
+longest modules are collected first; after each test module the compiled programs are released
+(tasrl_jax.driver.release_compiled)."""
 
 import gc
 
@@ -10,7 +11,17 @@ def pytest_addoption(parser):
     parser.addoption("--runslow", action="store_true", default=False, help="also run tests marked slow")
 
 
+# The modules that take longest (`pytest --durations`: the car_goal1 pipeline is a third of the suite), run
+# first: the suite is single-threaded compile and small-batch work, so the README runs it on two workers
+# (`-n 2`, pytest-xdist, one module per worker at a time), and a long module started last would leave one
+# worker idle while the other finishes it.
+LONGEST_FIRST = ("test_safetygym_pipeline.py", "test_baselines.py", "test_seeds.py", "test_ahead.py",
+                 "test_baselines_offline.py")
+
+
 def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: the rest keep their order
     if config.getoption("--runslow"):
         return
     skip_slow = pytest.mark.skip(reason="slow: run with --runslow")
