@@ -176,6 +176,13 @@ def _format(value: Any, fmt: str | None) -> str:
     return str(value)
 
 
+def seed_mean(rows: Iterable[Mapping[str, Any]], key: str) -> float:
+    """The mean of `key` over one iteration's rows (one per seed) that have a finite value, NaN if none
+    has (an iteration in which no episode ended has no return): shown as "-" by progress_line."""
+    values = [row[key] for row in rows if math.isfinite(row[key])]
+    return math.fsum(values) / len(values) if values else math.nan
+
+
 def progress_line(prefix: str, items: Iterable[tuple]) -> str:
     """'prefix | name value | name value …' from (name, value) or (name, value, format) items."""
     parts = [prefix]

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from tensorboardX.proto import event_pb2
 
-from tasrl_jax.progress import MetricsWriter
+from tasrl_jax.progress import MetricsWriter, progress_line, seed_mean
 
 
 def read_scalars(folder: Path) -> dict[str, list[tuple[int, float]]]:
@@ -51,3 +51,12 @@ def test_event_files_hold_the_csv_columns_per_seed_and_follow_a_resume(tmp_path)
     resumed.close()
     assert read_scalars(tmp_path / "tensorboard" / "seed_0")["return"] == [(1, -10.0), (2, -20.0), (3, -30.0)]
     assert read_scalars(tmp_path / "tensorboard" / "seed_1")["return"] == [(1, -9.0), (2, -19.0)]
+
+
+def test_the_progress_mean_skips_seeds_without_a_value_and_shows_a_dash_when_none_has_one(recwarn):
+    """An iteration in which no 1 000-step car episode ended has no return in any seed: "-", no warning."""
+    rows = [{"return": math.nan}, {"return": 2.0}, {"return": 4.0}]
+    assert seed_mean(rows, "return") == 3.0
+    assert math.isnan(seed_mean(rows[:1], "return"))
+    assert progress_line("[x]", [("return", seed_mean(rows[:1], "return"), ".1f")]) == "[x] | return -"
+    assert not recwarn.list

@@ -11,6 +11,7 @@ running observation statistics resume with it.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from pathlib import Path
 from typing import Any, Callable
@@ -24,7 +25,7 @@ from tasrl_jax.config_io import config_to_dict
 from tasrl_jax.driver import EVAL_FILE, Cadence, StageLoop, eval_keys, first_seed, fmt_list, seed_keys
 from tasrl_jax.onpolicy.config import ONPOLICY_ALGORITHMS
 from tasrl_jax.onpolicy.trainer import EPISODE_KEYS, OnPolicyTrainer, make_onpolicy_trainer
-from tasrl_jax.progress import progress_line
+from tasrl_jax.progress import progress_line, seed_mean
 
 LEARNER = "onpolicy"
 LOSS_KEYS = ("value_loss", "kl", "episode_cost_estimate")
@@ -98,7 +99,7 @@ class OnPolicyStage(StageLoop):
         return rows
 
     def progress(self, rows, iteration, evaluation):
-        mean = lambda key: float(np.nanmean([row[key] for row in rows]))  # noqa: E731
+        mean = functools.partial(seed_mean, rows)
         items = [("it", f"{iteration}/{self.cadence.num_iterations}"), ("steps", rows[0]["env_steps"], ",d"),
                  ("return", mean("return"), ".1f"), ("cost", mean("cost"), ".2f"),
                  ("success", mean("success_rate"), ".2f"), ("kl", mean("kl"), ".2g"),

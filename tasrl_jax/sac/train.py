@@ -11,6 +11,7 @@ tasrl_jax.sac.trainer; the shared loop pieces are tasrl_jax.driver.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from functools import partial
 from pathlib import Path
@@ -35,7 +36,7 @@ from tasrl_jax.driver import (
     fmt_list,
     seed_keys,
 )
-from tasrl_jax.progress import progress_line
+from tasrl_jax.progress import progress_line, seed_mean
 from tasrl_jax.sac.state import LOSS_KEYS
 from tasrl_jax.sac.trainer import SAC_STAGES, SACTrainer, make_trainer
 
@@ -227,9 +228,7 @@ def _metric_rows(
 
 
 def _progress(label, rows, iteration, total, evaluation) -> str:
-    mean = lambda key: float(np.nanmean([row[key] for row in rows])) if any(
-        math.isfinite(row[key]) for row in rows
-    ) else math.nan
+    mean = functools.partial(seed_mean, rows)
     items = [
         ("it", f"{iteration}/{total}"),
         ("steps", rows[0]["env_steps"], ",d"),
