@@ -11,7 +11,6 @@ tasrl_jax.sac.trainer; the shared loop pieces are tasrl_jax.driver.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 from functools import partial
 from pathlib import Path
@@ -228,7 +227,7 @@ def _metric_rows(
 
 
 def _progress(label, rows, iteration, total, evaluation) -> str:
-    mean = functools.partial(seed_mean, rows)
+    mean = partial(seed_mean, rows)
     items = [
         ("it", f"{iteration}/{total}"),
         ("steps", rows[0]["env_steps"], ",d"),
