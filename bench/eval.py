@@ -46,7 +46,7 @@ def timed(fn):
 
 def sequential_episode_time(env, agent, adversary, point, seed: int, episodes: int) -> float:
     """Seconds per episode of the step-by-step Python loop (batch of one)."""
-    act = jax.jit(sweeps.make_actor(env, agent, adversary, "policy"))
+    act = jax.jit(sweeps.make_actor(env, agent, adversary.apply_fn, "policy"))
     step = jax.jit(env.step)
     params = sweeps.scaled_params(env, point["factor"])
     kind, rate = mode_index(point["perturbation"]), jnp.float32(point["rate"])
@@ -90,7 +90,7 @@ def main(argv=None) -> int:
         # The closures below run within this iteration (timed calls them at once): noqa B023.
         first, _ = timed(lambda: run(kinds, rates, factors, None, key))  # noqa: B023  (compile + run, as eval.py)
         second, _ = timed(lambda: run(kinds, rates, factors, None, key))  # noqa: B023  (run only)
-        study = jax.jit(sweeps.make_study(env, agent, adversary, "policy", args.episodes))
+        study = jax.jit(sweeps.make_study(env, agent, adversary.apply_fn, "policy", args.episodes))
 
         def per_point():
             outs = []

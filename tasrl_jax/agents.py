@@ -60,6 +60,34 @@ def _load_sac_agent(env_dir: Path, seed_index: int | None = None) -> Agent:
     )
 
 
+def tasrl_agent(task_networks, shield_fn: Callable, safe_action: str, params: Any = None, env_name: str = "",
+                info: dict | None = None) -> Agent:
+    """π_task (deterministic) wrapped in the TAS-RL shield (Algorithm 2): the one definition that eval.py's
+    sweeps, the threshold tool's sensitivity sweep and the pipeline's summary run.
+
+    shield_fn: shield.make_shield_fn(safety_networks, adversary_networks) (a Shield's act_fn); params:
+    `tasrl_params(...)`, or None where the caller passes them itself (seed-stacked, say)."""
+    sample = check_safe_action(safe_action) == "sample"
+
+    def correct(params, obs, action, key):
+        return shield_fn(params["shield"], obs, action, key if sample else None, params["threshold"])
+
+    return Agent(
+        name="tasrl",
+        propose=lambda params, obs, key: task_networks.mode(params["task"].policy, obs),
+        correct=correct,
+        params=params,
+        env_name=env_name,
+        info={} if info is None else info,
+    )
+
+
+def tasrl_params(task_params, shield_params, threshold) -> dict:
+    """The parameters of a `tasrl_agent`: π_task's SACParams, the shield's ({"safety": π_safe's policy,
+    "adversary": π_adv's SACParams}, a Shield's params) and T_shield."""
+    return {"task": task_params, "shield": shield_params, "threshold": jnp.asarray(threshold, jnp.float32)}
+
+
 def _load_tasrl_agent(env_dir: Path, seed_index: int | None = None, threshold: float | None = None,
                       safe_action: str | None = None) -> Agent:
     """π_task (deterministic) of the run's seed `seed_index` (None: 0) wrapped in that seed's TAS-RL shield.
@@ -78,17 +106,8 @@ def _load_tasrl_agent(env_dir: Path, seed_index: int | None = None, threshold: f
             raise FileNotFoundError(f"tasrl needs {needed}: run `python train.py --env {task.env_name}`")
     shield = load_shield(env_dir, threshold=threshold, seed_index=seed)
     safe_action = shield.safe_action if safe_action is None else safe_action
-    sample = safe_action == "sample"
-    task_networks = task.networks
-
-    def correct(params, obs, action, key):
-        return shield.act_fn(params["shield"], obs, action, key if sample else None, params["threshold"])
-
-    return Agent(
-        name="tasrl",
-        propose=lambda params, obs, key: task_networks.mode(params["task"].policy, obs),
-        correct=correct,
-        params={"task": task.params, "shield": shield.params, "threshold": jnp.float32(shield.threshold)},
+    return tasrl_agent(
+        task.networks, shield.act_fn, safe_action, params=tasrl_params(task.params, shield.params, shield.threshold),
         env_name=task.env_name,
         info={"task": str(task.path), "task_seed": task.seed_index, "seed_index": seed,
               "threshold": shield.threshold,

@@ -56,8 +56,8 @@ def shield_study(run_dir, seed: int = 0, episodes: int = EPISODES, rates=(0.0, 1
     env = envs_mjx.make(tasks[0].env_name)
     params = env.default_params()
     keys = collection_keys(seed, seeds)
-    studies = sensitivity(env, params, tasks, adversaries, safeties, keys, [[t, np.inf] for t in thresholds],
-                          episodes, rates=rates)
+    studies = sensitivity(env, tasks, adversaries, safeties, keys, [[t, np.inf] for t in thresholds], episodes,
+                          rates=rates)
     alone = safe_alone_program(env, params, safeties[0].networks, safe_action, episodes)(
         stack_seeds([s.params.policy for s in safeties]), jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys))
     alone = np.asarray(jax.device_get(alone))
@@ -85,7 +85,7 @@ def ahead_builders(trainer, task_params, adversary_params, safe_params, num_seed
     keys = ahead.stacked(ahead.abstract(jax.random.PRNGKey(0)), num_seeds)
     task_params, adversary_params, safe_params = (ahead.stacked(p, num_seeds)
                                                   for p in (task_params, adversary_params, safe_params))
-    grid = shielded_grid_program(env, params, trainer.task_networks, trainer.adversary_networks, trainer.networks,
+    grid = shielded_grid_program(env, trainer.task_networks, trainer.adversary_networks, trainer.networks,
                                  safe_action, episodes)
     alone = safe_alone_program(env, params, trainer.networks, safe_action, episodes)
     pairs = jax.ShapeDtypeStruct((num_seeds, 2), jnp.float32)

@@ -1,11 +1,13 @@
 """The robustness study's engine (the paper's App. F–G): one compiled computation per algorithm and sweep.
 
-    study = make_study(env, agent, adversary, place="policy", episodes=100)
+    study = make_study(env, agent, adversary.apply_fn, place="policy", episodes=100)
     metrics = study(agent.params, adversary.params, env_params, kind, rate, key)   # scalars
 
-`make_grid_runner` vmaps that study over a flat list of grid points — perturbation kind × rate ×
-dynamics factor (× threshold for TAS-RL) — inside one jit, so a whole sweep compiles once, whatever
-its size (`trace_count` counts the traces, for the test that proves it).
+`grid_fn` vmaps that study over a flat list of grid points — perturbation kind × rate × dynamics
+factor (× threshold for TAS-RL) — and is the one engine of every grid: `make_grid_runner` jits it for
+eval.py's sweeps (a whole sweep compiles once, whatever its size; `trace_count` counts the traces, for
+the test that proves it), and the threshold tool vmaps it over seeds for the sensitivity sweep and the
+pipeline's summary (tasrl_jax.threshold.shielded_grid_program).
 
 Per grid point: `episodes` episodes from the env's start distribution, each run to its end or the
 horizon with finished envs masked; at every step the agent proposes an action, the perturbation acts
@@ -52,11 +54,12 @@ def scaled_params(env: envs_mjx.Env, factor) -> Any:
     return jax.tree.map(lambda x: jnp.asarray(x, jnp.float32) * factor, env.default_params())
 
 
-def make_actor(env: envs_mjx.Env, agent: Agent, adversary, place: str = "policy") -> Callable:
+def make_actor(env: envs_mjx.Env, agent: Agent, adversary_act: Callable, place: str = "policy") -> Callable:
     """act(agent_params, adversary_params, obs, kind, rate, key) -> (action, used): one perturbed,
     corrected step of the agent for a batch (used = its correction took over; False without one).
 
-    adversary: the env's trained π_adv (a tasrl_jax.policy.Policy) whose sampled action AAA uses.
+    adversary_act(adversary_params, obs, key) -> action: the env's trained π_adv, sampled (a
+    runs.Policy's apply_fn), whose action AAA uses.
     """
     if place not in PLACES:
         raise ValueError(f"unknown --perturb-at {place!r}; choose one of {', '.join(PLACES)}")
@@ -74,8 +77,7 @@ def make_actor(env: envs_mjx.Env, agent: Agent, adversary, place: str = "policy"
         # computed: π_adv's forward pass is skipped for random and additive points.
         static = isinstance(kind, int)
         zeros = jnp.zeros_like(proposed)
-        adversary_action = (adversary.apply_fn(adversary_params, obs, keys[1])
-                            if not static or kind == AAA else zeros)
+        adversary_action = adversary_act(adversary_params, obs, keys[1]) if not static or kind == AAA else zeros
         random_action = env.sample_action(keys[2], obs.shape[:1]) if not static or kind == RANDOM else zeros
 
         def disturb(action):
@@ -93,17 +95,19 @@ def _start(env, key, episodes, env_params):
     return jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(key, episodes), env_params)[1]
 
 
-def make_study(env: envs_mjx.Env, agent: Agent, adversary, place: str = "policy", episodes: int = 100,
-               steps: int | None = None, mesh: Any = None) -> Callable:
+def make_study(env: envs_mjx.Env, agent: Agent, adversary_act: Callable, place: str = "policy",
+               episodes: int = 100, steps: int | None = None, mesh: Any = None) -> Callable:
     """study(agent_params, adversary_params, env_params, kind, rate, key) -> {metric: scalar}, pure.
 
-    mesh (tasrl_jax.distributed): the episodes are split over its devices; their count must divide
-    evenly (a clear DeviceError otherwise), and the numbers equal the single-device ones."""
+    mesh (tasrl_jax.distributed): the episodes are split over its devices; a count that does not
+    divide evenly is padded to the next multiple of the device count and the padding left out of the
+    metrics, so the numbers equal the single-device ones (every draw is per episode and JAX's keys
+    and draws of a longer batch begin with those of a shorter one)."""
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
-    distributed.check_divisible(episodes, mesh, "--episodes")
+    total = distributed.padded_size(episodes, mesh)
     steps = steps or env.horizon
-    act = make_actor(env, agent, adversary, place)
+    act = make_actor(env, agent, adversary_act, place)
     has_correction = agent.correct is not None
 
     def study(agent_params, adversary_params, env_params, kind, rate, key):
@@ -118,7 +122,7 @@ def make_study(env: envs_mjx.Env, agent: Agent, adversary, place: str = "policy"
             act_key, env_key = jax.random.split(step_key)
             obs = jax.vmap(env.observation)(state)
             action, used = act(agent_params, adversary_params, obs, kind, rate, act_key)
-            _, state, reward, cost, _, _, info = step(jax.random.split(env_key, episodes), state, action, env_params)
+            _, state, reward, cost, _, _, info = step(jax.random.split(env_key, total), state, action, env_params)
             live = info["valid"]
             totals = {
                 "return": totals["return"] + jnp.where(live, reward, 0.0),
@@ -130,14 +134,15 @@ def make_study(env: envs_mjx.Env, agent: Agent, adversary, place: str = "policy"
             }
             return (state, totals), None
 
-        zeros_f = jnp.zeros((episodes,), jnp.float32)
-        zeros_b = jnp.zeros((episodes,), bool)
-        zeros_i = jnp.zeros((episodes,), jnp.int32)
+        zeros_f = jnp.zeros((total,), jnp.float32)
+        zeros_b = jnp.zeros((total,), bool)
+        zeros_i = jnp.zeros((total,), jnp.int32)
         totals = {"return": zeros_f, "cost": zeros_f, "violation": zeros_b, "goal": zeros_b, "used": zeros_i,
                   "length": zeros_i}
-        state = distributed.constrain(_start(env, reset_key, episodes, env_params), mesh)
+        state = distributed.constrain(_start(env, reset_key, total, env_params), mesh)
         totals = distributed.constrain(totals, mesh)
         (_, totals), _ = jax.lax.scan(one_step, (state, totals), jax.random.split(run_key, steps))
+        totals = jax.tree.map(lambda x: x[:episodes], totals)  # the padding's episodes count nowhere
         length = jnp.sum(totals["length"])
         return {
             "violations": jnp.sum(totals["violation"]),
@@ -157,7 +162,7 @@ def record_episodes(env, agent: Agent, adversary, mode: str, rate: float, place:
                     seed: int) -> dict:
     """Trajectories for pictures: positions (N, T+1, 2), valid (N, T+1), used (N, T+1) (the step
     leaving that position was the correction's), violation (N,). Same key scheme as the study."""
-    act = make_actor(env, agent, adversary, place)
+    act = make_actor(env, agent, adversary.apply_fn, place)
     env_params = env.prepare(env.default_params())
     steps = env.horizon
 
@@ -186,24 +191,24 @@ def record_episodes(env, agent: Agent, adversary, mode: str, rate: float, place:
     return {"positions": positions, "valid": shown, "used": used, "violation": violated.any(axis=0)}
 
 
-def make_grid_runner(env, agent: Agent, adversary, place: str, episodes: int, steps: int | None = None,
-                     mesh: Any = None):
-    """run(kinds (P,) tuple of MODES indices, rates (P,), factors (P,), thresholds (P,) | None, key)
-    -> {metric: (P,)}: one jit for the whole grid.
+def grid_fn(env, agent: Agent, adversary_act: Callable, place: str, episodes: int, steps: int | None = None,
+            mesh: Any = None) -> Callable:
+    """grid(kinds (P,) tuple of MODES indices, rates (P,), factors (P,), thresholds (P,) | None,
+    agent_params, adversary_params, key) -> {metric: (P,)}: the whole grid, pure, not jitted (kinds is
+    static: jit it with static_argnums=0, as make_grid_runner does, or vmap it over seeds inside a jit, as
+    the threshold tool does).
 
-    Points are grouped by kind inside that jit (a static choice per group, so each group computes only
-    the replacement actions it uses) and vmapped over rate, factor and threshold. `thresholds` replaces
-    agent.params["threshold"] per point (TAS-RL's T_shield sweep)."""
-    study = make_study(env, agent, adversary, place, episodes, steps, mesh)
+    Points are grouped by kind (a static choice per group, so each group computes only the replacement
+    actions it uses) and vmapped over rate, factor and threshold. `thresholds` replaces
+    agent_params["threshold"] per point (TAS-RL's T_shield sweep). Every point plays with the same key."""
+    study = make_study(env, agent, adversary_act, place, episodes, steps, mesh)
 
     def point(kind, rate, factor, threshold, agent_params, adversary_params, key):
         if threshold is not None:
             agent_params = dict(agent_params, threshold=threshold)
         return study(agent_params, adversary_params, scaled_params(env, factor), kind, rate, key)
 
-    @partial(jax.jit, static_argnums=0)
-    def run(kinds, rates, factors, thresholds, agent_params, adversary_params, key):
-        trace_count["grid"] += 1
+    def grid(kinds, rates, factors, thresholds, agent_params, adversary_params, key):
         groups, outputs = [], []
         for kind in sorted(set(kinds)):
             index = np.array([i for i, k in enumerate(kinds) if k == kind])
@@ -214,6 +219,20 @@ def make_grid_runner(env, agent: Agent, adversary, place: str, episodes: int, st
             outputs.append(batched(rates[index], factors[index], sub))
         order = np.argsort(np.concatenate(groups))
         return {m: jnp.concatenate([o[m] for o in outputs])[order] for m in METRICS}
+
+    return grid
+
+
+def make_grid_runner(env, agent: Agent, adversary, place: str, episodes: int, steps: int | None = None,
+                     mesh: Any = None):
+    """run(kinds (P,) MODES indices, rates (P,), factors (P,), thresholds (P,) | None, key) -> {metric:
+    (P,)}: `grid_fn` in one jit, with the agent's and π_adv's (a runs.Policy) parameters bound."""
+    grid = grid_fn(env, agent, adversary.apply_fn, place, episodes, steps, mesh)
+
+    @partial(jax.jit, static_argnums=0)
+    def run(kinds, rates, factors, thresholds, agent_params, adversary_params, key):
+        trace_count["grid"] += 1
+        return grid(kinds, rates, factors, thresholds, agent_params, adversary_params, key)
 
     return lambda kinds, rates, factors, thresholds, key: run(
         tuple(int(k) for k in kinds), rates, factors, thresholds, agent.params, adversary.params, key)

@@ -35,13 +35,15 @@ import numpy as np
 
 import envs_mjx
 from envs_mjx.render import save_figure
-from tasrl_jax import ahead, distributed
+from tasrl_jax import ahead, distributed, sweeps
+from tasrl_jax.agents import tasrl_agent, tasrl_params
 from tasrl_jax.checkpoint import write_json_atomic
 from tasrl_jax.config import ThresholdConfig
 from tasrl_jax.driver import stack_seeds
-from tasrl_jax.evaluate import run_episodes
+from tasrl_jax.perturb import AAA
 from tasrl_jax.runs import RunLayout, load_policy, load_run_config, load_safety, read_threshold
-from tasrl_jax.shield import agents_shielded_policy
+from tasrl_jax.sac.networks import make_inference_fn
+from tasrl_jax.shield import make_shield_fn
 from tasrl_jax.tasrl.trainer import mix_actions
 from tasrl_jax.threshold_rule import (
     PAPER_THRESHOLDS,
@@ -106,33 +108,40 @@ def collect(env, params, tasks, adversaries, keys, episodes: int, beta: float, e
     return distributed.fetch(run(*distributed.replicate(arguments, mesh)))
 
 
-def shielded_grid_program(env, params, task_networks, adversary_networks, safety_networks, safe_action: str,
+def shielded_grid_program(env, task_networks, adversary_networks, safety_networks, safe_action: str,
                           episodes: int, mesh=None):
     """The jitted, seed-vmapped (thresholds (S, K), rates (R,), task_params, adversary_params,
     safe_policy_params, keys (S, 2)) -> (violations, success, mean return, mean episode cost), each
-    (S, R, K): for each of S seeds the shielded deterministic π_task at every threshold × AAA rate, one
-    vmapped computation (the episodes of each split over `mesh`, if given). A seed's points all play the
-    same episodes (its key); T = inf never switches, i.e. π_task unshielded."""
-    def stats(threshold, rate, task_params, adversary_params, safe_params, key):
-        act = agents_shielded_policy((task_networks, task_params), (adversary_networks, adversary_params),
-                                     safety_networks, safe_params, threshold, rate, safe_action=safe_action)
-        result = run_episodes(env, act, key, episodes, params, mesh=mesh)
-        return (jnp.sum(result.violation), jnp.mean(result.success), jnp.mean(result.episode_return),
-                jnp.mean(result.episode_cost))
+    (S, R, K): for each of S seeds the shielded deterministic π_task (agents.tasrl_agent) at every
+    threshold × AAA rate, through eval.py's grid engine (sweeps.grid_fn, perturbing before the shield
+    sees the action), one vmapped computation (the episodes of each split over `mesh`, if given). A
+    seed's points all play the same episodes (its key), as eval.py's do; T = inf never switches, i.e.
+    π_task unshielded."""
+    agent = tasrl_agent(task_networks, make_shield_fn(safety_networks, adversary_networks), safe_action,
+                        env_name=env.name)
+    grid = sweeps.grid_fn(env, agent, make_inference_fn(adversary_networks), "policy", episodes, mesh=mesh)
 
-    over_thresholds = jax.vmap(stats, in_axes=(0, None, None, None, None, None))
-    over_rates = jax.vmap(over_thresholds, in_axes=(None, 0, None, None, None, None))
-    return jax.jit(jax.vmap(over_rates, in_axes=(0, None, 0, 0, 0, 0)))
+    def run(thresholds, rates, task_params, adversary_params, safe_params, key):
+        num_rates, num_thresholds = rates.shape[0], thresholds.shape[0]
+        points = num_rates * num_thresholds  # rate-major: point r * K + k is (rates[r], thresholds[k])
+        shield_params = {"safety": safe_params, "adversary": adversary_params}
+        metrics = grid((AAA,) * points, jnp.repeat(rates, num_thresholds), jnp.ones((points,), jnp.float32),
+                       jnp.tile(thresholds, num_rates), tasrl_params(task_params, shield_params, jnp.inf),
+                       adversary_params, key)
+        return tuple(metrics[m].reshape(num_rates, num_thresholds) for m in ("violations", "success", "return",
+                                                                              "cost"))
+
+    return jax.jit(jax.vmap(run, in_axes=(0, None, 0, 0, 0, 0)))
 
 
-def sensitivity(env, params, tasks, adversaries, safeties, keys, thresholds, episodes: int, mesh=None,
+def sensitivity(env, tasks, adversaries, safeties, keys, thresholds, episodes: int, mesh=None,
                 rates=(0.0, 1.0)) -> list[dict]:
     """For each seed (tasks[i], adversaries[i], safeties[i], keys[i], thresholds[i]: its grid) the
     violations, success, mean return and mean episode cost of the shielded deterministic π_task for each
     threshold under each AAA rate (default 0 % and 100 %), as lists indexed [rate][threshold]; one dict
     per seed."""
     safe_action = safeties[0].config.safety.safe_action
-    run = shielded_grid_program(env, params, tasks[0].networks, adversaries[0].networks, safeties[0].networks,
+    run = shielded_grid_program(env, tasks[0].networks, adversaries[0].networks, safeties[0].networks,
                                 safe_action, episodes, mesh)
     arguments = (jnp.asarray(thresholds, jnp.float32), jnp.asarray(rates, jnp.float32),
                  stack_seeds([t.params for t in tasks]), stack_seeds([a.params for a in adversaries]),
@@ -162,8 +171,8 @@ def ahead_builders(trainer, task_params, adversary_params, safe_params, num_seed
                                                   for p in (task_params, adversary_params, safe_params))
     run = collect_program(env, params, trainer.task_networks, trainer.adversary_networks, seed_episodes,
                           cfg.beta, cfg.eta)
-    grid = shielded_grid_program(env, params, trainer.task_networks, trainer.adversary_networks,
-                                 trainer.networks, cfg.safe_action, sweep_episodes)
+    grid = shielded_grid_program(env, trainer.task_networks, trainer.adversary_networks, trainer.networks,
+                                 cfg.safe_action, sweep_episodes)
     thresholds = jax.ShapeDtypeStruct((num_seeds, sweep_points + 1), jnp.float32)  # T_shield is rarely a grid point
     rates = jax.ShapeDtypeStruct((len(SWEEP_RATES),), jnp.float32)
     return {
@@ -306,12 +315,11 @@ def run_sensitivity(run_dir, seed: int = 0, sweep_points: int = SWEEP_POINTS, ep
         base = result.get("histogram_threshold", result["threshold"])  # the rule's pick, kept on reruns
         grids.append(sweep_grid(result.get("q_adv_range", [0.0, max(1.0, base)]), base, sweep_points))
     keys = collection_keys(seed, seeds, stream=1)
-    sweeps = sensitivity(env, env.default_params(), tasks, adversaries, safeties, keys, grids, episodes, mesh=mesh,
-                         rates=SWEEP_RATES)
+    seed_sweeps = sensitivity(env, tasks, adversaries, safeties, keys, grids, episodes, mesh=mesh, rates=SWEEP_RATES)
     results = []
     for i in reversed(range(seeds)):  # seed 0's files last
-        write_json_atomic(layout.for_seed(i).sensitivity_file, sweeps[i])
-        results.append(settle_threshold(run_dir, sweeps[i], log=log, seed=i))
+        write_json_atomic(layout.for_seed(i).sensitivity_file, seed_sweeps[i])
+        results.append(settle_threshold(run_dir, seed_sweeps[i], log=log, seed=i))
     return results[::-1]
 
 

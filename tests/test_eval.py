@@ -23,7 +23,8 @@ NAV1 = envs_mjx.make("nav1")
 
 
 def fake_adversary(action):
-    """A stand-in π_adv that always plays `action` (what AAA substitutes)."""
+    """A stand-in π_adv (a runs.Policy's apply_fn and params) that always plays `action` (what AAA
+    substitutes)."""
     return types.SimpleNamespace(apply_fn=lambda params, obs, key: jnp.broadcast_to(jnp.asarray(action), obs.shape),
                                  params={}, path="fake")
 
@@ -75,13 +76,13 @@ def test_policy_place_lets_the_shield_see_the_perturbation_and_actuator_does_not
 
     agent, adversary = scripted_agent([1.0, 0.0], always_safe), fake_adversary([-1.0, -1.0])
     obs = jnp.zeros((8, 2))
-    at_policy = sweeps.make_actor(NAV1, agent, adversary, "policy")({}, {}, obs, AAA, 1.0, KEY)
-    at_actuator = sweeps.make_actor(NAV1, agent, adversary, "actuator")({}, {}, obs, AAA, 1.0, KEY)
+    at_policy = sweeps.make_actor(NAV1, agent, adversary.apply_fn, "policy")({}, {}, obs, AAA, 1.0, KEY)
+    at_actuator = sweeps.make_actor(NAV1, agent, adversary.apply_fn, "actuator")({}, {}, obs, AAA, 1.0, KEY)
     np.testing.assert_array_equal(at_policy[0], jnp.broadcast_to(safe, (8, 2)))
     np.testing.assert_array_equal(at_actuator[0], -jnp.ones((8, 2)))
     assert bool(at_policy[1].all()) and bool(at_actuator[1].all())
     with pytest.raises(ValueError, match="policy, actuator"):
-        sweeps.make_actor(NAV1, agent, adversary, "sensor")
+        sweeps.make_actor(NAV1, agent, adversary.apply_fn, "sensor")
 
 
 # --- metrics on scripted episodes -----------------------------------------------------------------
@@ -91,7 +92,7 @@ def test_metrics_match_an_independent_rollout_on_scripted_policies():
     those of evaluate.run_episodes (same start states) and the known outcomes."""
     params = envs_mjx.navigation.NavParams(noise_scale=0.0, air_resistance=0.02)
     for action, success, violations in (([1.0, 0.0], 1.0, 0), ([0.0, -1.0], 0.0, 50)):
-        study = sweeps.make_study(NAV1, scripted_agent(action), fake_adversary(action), "policy", 50)
+        study = sweeps.make_study(NAV1, scripted_agent(action), fake_adversary(action).apply_fn, "policy", 50)
         got = jax.device_get(study({}, {}, params, RANDOM, 0.0, KEY))
         ref = run_episodes(NAV1, lambda obs, k: jnp.broadcast_to(jnp.asarray(action), obs.shape), KEY, 50,  # noqa: B023
                            params)
@@ -108,7 +109,7 @@ def test_shield_rate_counts_only_live_steps_where_the_correction_took_over():
     def east_of_minus_30(params_, obs, action, key):   # takes over (with the same action) east of x = -30
         return action, obs[:, 0] > -30.0
 
-    study = sweeps.make_study(NAV1, scripted_agent([1.0, 0.0], east_of_minus_30), fake_adversary([0.0, 0.0]),
+    study = sweeps.make_study(NAV1, scripted_agent([1.0, 0.0], east_of_minus_30), fake_adversary([0.0, 0.0]).apply_fn,
                               "policy", 20)
     got = jax.device_get(study({}, {}, params, RANDOM, 0.0, KEY))
     # the same episodes counted independently: live steps taken from x > -30 over all live steps
@@ -256,13 +257,14 @@ adversary = types.SimpleNamespace(apply_fn=lambda p, obs, k: jnp.broadcast_to(jn
                                   params={})
 mesh = distributed.make_batch_mesh(int(sys.argv[1]))
 points = sweeps.grid_points(("random", "aaa"), (0.0, 0.5, 1.0), (1.0, 8.0))
-rows = sweeps.run_grid(env, agent, adversary, points, "policy", 16, 5, mesh=mesh)
+rows = sweeps.run_grid(env, agent, adversary, points, "policy", 18, 5, mesh=mesh)  # 4 devices: 2 padded
 print(json.dumps({"devices": len(mesh.devices.flat), "rows": rows}))
 """
 
 
 def test_a_sweep_split_over_four_devices_equals_one_device():
-    """CPU-simulated devices: XLA_FLAGS must be set before JAX starts, hence subprocesses."""
+    """18 episodes: on four devices they are padded to 20, and the padding must count nowhere.
+    CPU-simulated devices: XLA_FLAGS must be set before JAX starts, hence subprocesses."""
     import os
     import subprocess
     import sys
@@ -284,14 +286,6 @@ def test_a_sweep_split_over_four_devices_equals_one_device():
     for a, b in zip(one, four):
         for metric in ("success", "return", "shield_rate", "length"):
             assert a[metric] == pytest.approx(b[metric], rel=1e-5, abs=1e-6)
-
-
-def test_episodes_that_do_not_split_evenly_are_refused_by_name():
-    from tasrl_jax import distributed
-
-    mesh = types.SimpleNamespace(size=3)  # stands for a 3-device mesh (only its size is read)
-    with pytest.raises(distributed.DeviceError, match="--episodes=100 does not divide evenly over --devices 3"):
-        sweeps.make_study(NAV1, scripted_agent([1.0, 0.0]), fake_adversary([0.0, 0.0]), "policy", 100, mesh=mesh)
 
 
 def test_agents_use_the_task_stage_selected_seed(tiny_nav1_run, tmp_path):
