@@ -106,6 +106,10 @@ cpo:                 # the TAS-RL code's CPO (dobro12): γ 0.99, GAE 0.97, max-K
   num_iterations: 625        # 1e7 env steps
 ppo_lag:             # PPO-Lagrangian (OmniSafe's and Safety Gym's baseline), cost limit 25
   cost_limit: 25.0
+  ppo_target_kl: 0.02        # OmniSafe's PPOLag.yaml: an update's epochs stop at KL 0.02 (kl_early_stop)
+  lagrangian_optimizer: adam # OmniSafe's λ: Adam at lr 0.035 from 0.001. The PID at ki 0.05 without the KL
+  lagrangian_lr: 0.035       # stop drove λ to 62.8 on CarGoal1 and the reward to 0.5 (docs/results.md)
+  lagrangian_init: 0.001
   num_envs: 1000
   steps_per_iteration: 16
   num_iterations: 625        # 1e7 env steps

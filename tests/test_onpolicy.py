@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 from jax.flatten_util import ravel_pytree
 
@@ -20,7 +21,7 @@ from tasrl_jax.onpolicy.trust_region import (
     cpo_step,
     fisher_vector_product,
 )
-from tasrl_jax.onpolicy.updates import LagrangeState, PolicyData, trpo_update, update_multiplier
+from tasrl_jax.onpolicy.updates import LagrangeState, PolicyData, ppo_update, trpo_update, update_multiplier
 
 TINY = OnPolicyConfig(hidden_sizes=(8,), num_envs=4, steps_per_iteration=8, value_minibatches=2, ppo_minibatches=2,
                       value_epochs=2, ppo_epochs=2)
@@ -49,6 +50,10 @@ def test_config_errors_name_key_value_and_choices():
         OnPolicyConfig(max_kl=-0.1)
     with pytest.raises(ConfigError, match=r"'ppo_minibatches'.*divide.*16000.*7"):
         OnPolicyConfig(ppo_minibatches=7)
+    with pytest.raises(ConfigError, match=r"'lagrangian_optimizer'.*'pid', 'adam'.*'sgd'"):
+        OnPolicyConfig(lagrangian_optimizer="sgd")
+    with pytest.raises(ConfigError, match=r"'ppo_target_kl'.*-0.02"):
+        OnPolicyConfig(ppo_target_kl=-0.02)
 
 
 def test_conjugate_gradient_solves_random_spd_system():
@@ -149,6 +154,46 @@ def test_lagrange_multiplier_rises_above_the_cost_limit_and_falls_below_it(gains
     assert np.all(np.diff(above) > 0)
     assert np.all(np.diff(below) <= 0) and multipliers[10] < multipliers[9]
     assert multipliers[-1] == 0.0  # projected: never negative
+
+
+def test_adam_multiplier_moves_by_its_learning_rate_and_stays_non_negative():
+    """OmniSafe's λ: Adam on −λ·e. With a constant error Adam's bias-corrected step is exactly lr, so 10
+    iterations at cost 40 against 25 take λ from 0.001 to 0.001 + 10·0.035; below the limit it turns and
+    falls, to 0 and no further."""
+    config = OnPolicyConfig(algo="ppo_lag", cost_limit=25.0, lagrangian_optimizer="adam", lagrangian_lr=0.035,
+                            lagrangian_init=0.001)
+    lagrange, multipliers = LagrangeState.create(config.lagrangian_init), []
+    for episode_cost in [40.0] * 10 + [10.0] * 40:
+        lagrange = update_multiplier(lagrange, jnp.float32(episode_cost), config)
+        multipliers.append(float(lagrange.multiplier))
+    np.testing.assert_allclose(multipliers[:10], 0.001 + 0.035 * np.arange(1, 11), rtol=1e-5)
+    peak = int(np.argmax(multipliers))  # Adam's momentum carries λ up a few iterations past the switch
+    assert 10 <= peak <= 14 and np.all(np.diff(multipliers[peak:]) <= 0)
+    assert np.all(np.abs(np.diff(multipliers)) <= 0.035 * 1.001)
+    assert multipliers[-1] == 0.0
+    assert float(lagrange.integral) == 0.0  # the PID's memory stays untouched
+
+
+def test_ppo_epochs_stop_once_the_batch_kl_passes_the_target():
+    config = OnPolicyConfig(**{**TINY.__dict__, "algo": "ppo_lag", "ppo_epochs": 6, "policy_lr": 1e-2})
+    networks, params, data = tiny_policy_batch(jax.random.PRNGKey(4), config)
+    optimizer = optax.adam(config.policy_lr)
+
+    def update(target_kl):
+        cfg = OnPolicyConfig(**{**config.__dict__, "ppo_target_kl": target_kl})
+        return ppo_update(networks, cfg, optimizer, params, optimizer.init(params), data, 0.0, jax.random.PRNGKey(5))
+
+    batch_kl = lambda p: float(jnp.mean(gaussian_kl(*networks.distribution(params, data.stats, data.obs),  # noqa: E731
+                                                    *networks.distribution(p, data.stats, data.obs))))
+    free, _, free_metrics = update(1e9)
+    assert float(free_metrics["ppo_epochs"]) == 6
+    assert float(free_metrics["kl"]) == pytest.approx(batch_kl(free), rel=1e-5)
+    one, _, one_metrics = update(1e-9)
+    assert float(one_metrics["ppo_epochs"]) == 1  # one epoch always runs, then the KL is above 1e-9
+    assert batch_kl(one) > 1e-9 and float(one_metrics["kl"]) == pytest.approx(batch_kl(one), rel=1e-5)
+    assert batch_kl(one) < batch_kl(free)
+    middle = update(0.5 * batch_kl(free))[2]
+    assert 1 <= float(middle["ppo_epochs"]) < 6 and float(middle["kl"]) > 0.5 * batch_kl(free)
 
 
 # CPO runs every part of the trainer TRPO does; each case compiles twice (~1 min on a 2-core CPU).

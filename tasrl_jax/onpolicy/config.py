@@ -14,6 +14,7 @@ from tasrl_jax.config_io import ConfigError, _check_choice, _check_positive, _ch
 from tasrl_jax.networks import ACTIVATIONS
 
 ONPOLICY_ALGORITHMS = ("trpo", "cpo", "ppo_lag")
+LAGRANGIAN_OPTIMIZERS = ("pid", "adam")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,10 +47,15 @@ class OnPolicyConfig:
         steps_per_iteration steps (num_envs × steps_per_iteration env steps) and then updates once.
     policy_lr / ppo_clip / ppo_epochs / ppo_minibatches / max_grad_norm: PPO's Adam, ratio clip, and SGD
         passes over the batch.
-    lagrangian_init, lagrangian_kp, lagrangian_ki, lagrangian_kd: PID Lagrangian (Stooke et al. 2020)
-        on e = Ĵ_C − cost_limit: I ← max(0, I + ki·e),
-        λ = max(0, λ_0 + kp·e + I + kd·max(0, Ĵ_C − Ĵ_C_prev)).
-        kp = kd = 0 is projected gradient ascent on λ with step size ki.
+    ppo_target_kl: stop an update's epochs once the mean KL(π_old ‖ π) over the whole batch, measured
+        after each epoch, exceeds it (OmniSafe's kl_early_stop, 0.02 there; at least one epoch runs);
+        0 = every epoch runs.
+    lagrangian_optimizer: how λ follows e = Ĵ_C − cost_limit, starting from lagrangian_init:
+        "pid": PID Lagrangian (Stooke et al. 2020): I ← max(0, I + ki·e),
+            λ = max(0, λ_0 + kp·e + I + kd·max(0, Ĵ_C − Ĵ_C_prev)); kp = kd = 0 is projected gradient
+            ascent on λ with step size ki (λ moves by ki·e: +2.4 at a cost of 73 against 25 with ki 0.05);
+        "adam": Adam (β 0.9, 0.999) at lagrangian_lr on the loss −λ·e, then λ ← max(0, λ) (OmniSafe's
+            Lagrange: lr 0.035 from 0.001), so λ moves by about lagrangian_lr an iteration whatever e's size.
     num_iterations, log_every, eval_every, checkpoint_every (0 = only at the end; multiples of
         log_every), eval_episodes.
     """
@@ -81,10 +87,13 @@ class OnPolicyConfig:
     ppo_epochs: int = 10
     ppo_minibatches: int = 8
     max_grad_norm: float = 0.5
+    ppo_target_kl: float = 0.0
+    lagrangian_optimizer: str = "pid"
     lagrangian_init: float = 0.0
     lagrangian_kp: float = 0.0
     lagrangian_ki: float = 0.05
     lagrangian_kd: float = 0.0
+    lagrangian_lr: float = 0.035
     num_iterations: int = 200
     log_every: int = 10
     eval_every: int = 0
@@ -116,8 +125,11 @@ class OnPolicyConfig:
                      "num_iterations", "log_every", "eval_episodes"):
             _check_positive(name, getattr(self, name))
         _check_range("ppo_clip", self.ppo_clip, 0.0, 1.0, low_open=True, high_open=True)
+        _check_positive("ppo_target_kl", self.ppo_target_kl, allow_zero=True)
+        _check_choice("lagrangian_optimizer", self.lagrangian_optimizer, LAGRANGIAN_OPTIMIZERS)
         for name in ("lagrangian_init", "lagrangian_kp", "lagrangian_ki", "lagrangian_kd"):
             _check_positive(name, getattr(self, name), allow_zero=True)
+        _check_positive("lagrangian_lr", self.lagrangian_lr)
         batch = self.num_envs * self.steps_per_iteration
         for name in ("value_minibatches", "ppo_minibatches"):
             if batch % getattr(self, name):

@@ -45,16 +45,21 @@ class PolicyData(NamedTuple):
 
 @struct.dataclass
 class LagrangeState:
-    """PPO-Lagrangian's PID controller: multiplier λ, integral term, last episode-cost estimate."""
+    """PPO-Lagrangian's multiplier λ and its controller's memory: the PID's integral term and last
+    episode-cost estimate, Adam's two moment estimates and step count (each optimizer leaves the
+    other's at zero)."""
 
     multiplier: jax.Array
     integral: jax.Array
     previous_cost: jax.Array
+    moment: jax.Array
+    second_moment: jax.Array
+    steps: jax.Array
 
     @classmethod
     def create(cls, initial: float) -> "LagrangeState":
         zero = jnp.zeros((), jnp.float32)
-        return cls(jnp.asarray(initial, jnp.float32), zero, zero)
+        return cls(jnp.asarray(initial, jnp.float32), zero, zero, zero, zero, zero)
 
 
 def standardise(x: jax.Array) -> jax.Array:
@@ -131,15 +136,25 @@ def cpo_update(networks: OnPolicyNetworks, config, policy_params, data: PolicyDa
 
 
 def update_multiplier(lagrange: LagrangeState, episode_cost, config) -> LagrangeState:
-    """The PID Lagrangian step on the error e = episode_cost − cost_limit (OnPolicyConfig docstring);
-    with kp = kd = 0 it is projected gradient ascent λ ← max(0, λ + ki·e)."""
+    """One step of λ on the error e = episode_cost − cost_limit by config.lagrangian_optimizer
+    (OnPolicyConfig docstring): the PID step (kp = kd = 0: projected gradient ascent λ ← max(0, λ + ki·e)),
+    or Adam on the loss −λ·e with λ kept ≥ 0."""
     error = episode_cost - config.cost_limit
+    if config.lagrangian_optimizer == "adam":
+        beta1, beta2, eps = 0.9, 0.999, 1e-8  # torch.optim.Adam's defaults, as OmniSafe's λ optimizer
+        steps = lagrange.steps + 1.0
+        moment = beta1 * lagrange.moment - (1.0 - beta1) * error  # the loss's gradient is −e
+        second_moment = beta2 * lagrange.second_moment + (1.0 - beta2) * error ** 2
+        step = (moment / (1.0 - beta1 ** steps)) / (jnp.sqrt(second_moment / (1.0 - beta2 ** steps)) + eps)
+        return lagrange.replace(multiplier=jnp.maximum(0.0, lagrange.multiplier - config.lagrangian_lr * step),
+                                moment=moment, second_moment=second_moment, steps=steps)
     integral = jnp.maximum(0.0, lagrange.integral + config.lagrangian_ki * error)
     derivative = jnp.maximum(0.0, episode_cost - lagrange.previous_cost)
     multiplier = jnp.maximum(
         0.0, config.lagrangian_init + config.lagrangian_kp * error + integral + config.lagrangian_kd * derivative
     )
-    return LagrangeState(multiplier=multiplier, integral=integral, previous_cost=jnp.asarray(episode_cost, jnp.float32))
+    return lagrange.replace(multiplier=multiplier, integral=integral,
+                            previous_cost=jnp.asarray(episode_cost, jnp.float32))
 
 
 def ppo_update(networks: OnPolicyNetworks, config, optimizer, policy_params, opt_state, data: PolicyData,
@@ -167,10 +182,34 @@ def ppo_update(networks: OnPolicyNetworks, config, optimizer, policy_params, opt
         updates, state = optimizer.update(grads, state, params)
         return (optax.apply_updates(params, updates), state), (loss, kl)
 
-    (policy_params, opt_state), (losses, kls) = _epochs(
-        minibatch_step, (policy_params, opt_state), rows, config.ppo_epochs, config.ppo_minibatches, key
+    if not config.ppo_target_kl:
+        (policy_params, opt_state), (losses, kls) = _epochs(
+            minibatch_step, (policy_params, opt_state), rows, config.ppo_epochs, config.ppo_minibatches, key
+        )
+        return policy_params, opt_state, {"policy_loss": jnp.mean(losses), "kl": jnp.mean(kls[-1]),
+                                          "ppo_epochs": jnp.float32(config.ppo_epochs)}
+
+    def batch_kl(params):
+        return jnp.mean(gaussian_kl(old_mean, old_log_std, *networks.distribution(params, data.stats, data.obs)))
+
+    def epoch(carry, epoch_key):  # an epoch after the KL passed the target changes nothing
+        params, state, stopped, kl, done, loss_sum = carry
+
+        def run(args):
+            params, state = args
+            (params, state), (losses, _) = _epochs(minibatch_step, (params, state), rows, 1,
+                                                   config.ppo_minibatches, epoch_key)
+            return params, state, jnp.mean(losses)
+
+        params, state, loss = jax.lax.cond(stopped, lambda args: (*args, jnp.float32(0.0)), run, (params, state))
+        kl = jnp.where(stopped, kl, batch_kl(params))
+        return (params, state, stopped | (kl > config.ppo_target_kl), kl, done + ~stopped, loss_sum + loss), None
+
+    zero = jnp.float32(0.0)
+    (policy_params, opt_state, _, kl, epochs, loss_sum), _ = jax.lax.scan(
+        epoch, (policy_params, opt_state, jnp.bool_(False), zero, zero, zero), jax.random.split(key, config.ppo_epochs)
     )
-    return policy_params, opt_state, {"policy_loss": jnp.mean(losses), "kl": jnp.mean(kls[-1])}
+    return policy_params, opt_state, {"policy_loss": loss_sum / epochs, "kl": kl, "ppo_epochs": epochs}
 
 
 def value_update(networks: OnPolicyNetworks, config, optimizer, value_params, opt_state, obs, stats,
