@@ -121,7 +121,7 @@ def shielded_grid_program(env, task_networks, adversary_networks, safety_network
                         env_name=env.name)
     grid = sweeps.grid_fn(env, agent, make_inference_fn(adversary_networks), "policy", episodes, mesh=mesh)
 
-    def run(thresholds, rates, task_params, adversary_params, safe_params, key):
+    def shielded_grid(thresholds, rates, task_params, adversary_params, safe_params, key):  # one seed
         num_rates, num_thresholds = rates.shape[0], thresholds.shape[0]
         points = num_rates * num_thresholds  # rate-major: point r * K + k is (rates[r], thresholds[k])
         shield_params = {"safety": safe_params, "adversary": adversary_params}
@@ -131,7 +131,7 @@ def shielded_grid_program(env, task_networks, adversary_networks, safety_network
         return tuple(metrics[m].reshape(num_rates, num_thresholds) for m in ("violations", "success", "return",
                                                                               "cost"))
 
-    return jax.jit(jax.vmap(run, in_axes=(0, None, 0, 0, 0, 0)))
+    return jax.jit(jax.vmap(shielded_grid, in_axes=(0, None, 0, 0, 0, 0)))
 
 
 def sensitivity(env, tasks, adversaries, safeties, keys, thresholds, episodes: int, mesh=None,

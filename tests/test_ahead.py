@@ -80,7 +80,7 @@ def test_the_pipeline_finds_its_big_programs_compiled_ahead(tmp_path):
     )
     assert out.returncode == 0, out.stderr[-3000:]
     records = json.loads(out.stdout.split("RECORDS", 1)[1])
-    big = ("'jit_init'", "'jit_run'", "'jit_evaluate'", "'jit_stats'")
+    big = ("'jit_init'", "'jit_run'", "'jit_evaluate'", "'jit_shielded_grid'")
     main = [message for thread, message in records if thread == "MainThread" and any(n in message for n in big)]
     misses = [m for m in main if m.startswith("PERSISTENT COMPILATION CACHE MISS")]
     hits = [m for m in main if m.startswith("Persistent compilation cache hit")]
@@ -88,4 +88,4 @@ def test_the_pipeline_finds_its_big_programs_compiled_ahead(tmp_path):
     for name in big:
         assert any(name in m for m in hits), name
     ahead_misses = [m for thread, m in records if thread.startswith("tasrl-ahead") and "CACHE MISS" in m]
-    assert any("'jit_stats'" in m for m in ahead_misses)
+    assert any("'jit_shielded_grid'" in m for m in ahead_misses)

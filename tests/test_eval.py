@@ -243,6 +243,29 @@ def test_tiny_sweeps_end_to_end(tiny_nav1_run, tmp_path, capsys):
     assert len(list((out / "nav1" / "render").glob("*.gif"))) == 4
 
 
+def test_the_sensitivity_sweep_and_eval_py_are_one_engine(tiny_nav1_run):
+    """The threshold tool's seed-vmapped grid (the sensitivity sweep and the summary) and eval.py's
+    threshold sweep of the same agent, thresholds, rates, episodes and key give the same numbers."""
+    from tasrl_jax.agents import load_agent
+    from tasrl_jax.runs import RunLayout, load_policy, load_safety
+    from tasrl_jax.threshold import sensitivity
+
+    layout = RunLayout(tiny_nav1_run)
+    task, adversary, safety = load_policy(layout.task), load_policy(layout.adversary), load_safety(layout.safety)
+    thresholds, rates, key = [-3.0, -1.0, 1.0], (0.0, 1.0), 7
+    grid = sensitivity(NAV1, [task], [adversary], [safety], jax.random.PRNGKey(key)[None], [thresholds], 8,
+                       rates=rates)[0]
+    rows = sweeps.run_grid(NAV1, load_agent(tiny_nav1_run, "tasrl"), adversary,
+                           sweeps.grid_points(("aaa",), rates, thresholds=thresholds), "policy", 8, seed=key)
+    for i, row in enumerate(rows):  # rate-major, as the grid's [rate][threshold]
+        r, k = divmod(i, len(thresholds))
+        assert (row["rate"], row["threshold"]) == (rates[r], thresholds[k])
+        assert row["violations"] == grid["violations"][r][k] and row["success"] == grid["success"][r][k]
+        assert row["return"] == pytest.approx(grid["return"][r][k], rel=1e-5)
+        assert row["cost"] == pytest.approx(grid["cost"][r][k], abs=1e-6)
+    assert len({v for per_rate in grid["violations"] for v in per_rate}) > 1  # the thresholds matter here
+
+
 SHARDED_SWEEP = """
 import json, sys, types
 import jax, jax.numpy as jnp
