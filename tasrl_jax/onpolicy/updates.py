@@ -196,9 +196,7 @@ def ppo_update(networks: OnPolicyNetworks, config, optimizer, policy_params, opt
         params, state, stopped, kl, done, loss_sum = carry
 
         def run(args):
-            params, state = args
-            (params, state), (losses, _) = _epochs(minibatch_step, (params, state), rows, 1,
-                                                   config.ppo_minibatches, epoch_key)
+            (params, state), (losses, _) = _epoch(minibatch_step, args, rows, config.ppo_minibatches, epoch_key)
             return params, state, jnp.mean(losses)
 
         params, state, loss = jax.lax.cond(stopped, lambda args: (*args, jnp.float32(0.0)), run, (params, state))
@@ -235,14 +233,15 @@ def value_update(networks: OnPolicyNetworks, config, optimizer, value_params, op
     return value_params, opt_state, jnp.mean(losses)
 
 
+def _epoch(step_fn, carry, rows, minibatches: int, key):
+    """One shuffled pass of step_fn(carry, minibatch) over rows (a tuple of (B, ...) arrays) split into
+    `minibatches`; the carry and the stacked outputs (minibatches, ...)."""
+    order = jax.random.permutation(key, rows[0].shape[0])
+    shuffled = jax.tree.map(lambda x: x[order].reshape((minibatches, -1) + x.shape[1:]), rows)
+    return jax.lax.scan(step_fn, carry, shuffled)
+
+
 def _epochs(step_fn, carry, rows, epochs: int, minibatches: int, key):
-    """`epochs` shuffled passes of step_fn(carry, minibatch) over rows (a tuple of (B, ...) arrays)
-    split into `minibatches`; the carry and the stacked outputs (epochs, minibatches, ...)."""
-    size = rows[0].shape[0]
-
-    def epoch(carry, epoch_key):
-        order = jax.random.permutation(epoch_key, size)
-        shuffled = jax.tree.map(lambda x: x[order].reshape((minibatches, -1) + x.shape[1:]), rows)
-        return jax.lax.scan(step_fn, carry, shuffled)
-
-    return jax.lax.scan(epoch, carry, jax.random.split(key, epochs))
+    """`epochs` passes of `_epoch`, each with its own key; the carry and the stacked outputs (epochs,
+    minibatches, ...)."""
+    return jax.lax.scan(lambda c, k: _epoch(step_fn, c, rows, minibatches, k), carry, jax.random.split(key, epochs))
