@@ -187,10 +187,11 @@ def test_ppo_epochs_stop_once_the_batch_kl_passes_the_target():
                                                     *networks.distribution(p, data.stats, data.obs))))
     free, _, free_metrics = update(1e9)
     assert float(free_metrics["ppo_epochs"]) == 6
-    off = update(0.0)[0]  # no early stop: the same epochs, the same shuffles
+    off, _, off_metrics = update(0.0)  # no early stop: the same epochs, the same shuffles
     for a, b in zip(jax.tree.leaves(free), jax.tree.leaves(off)):
         np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
     assert float(free_metrics["kl"]) == pytest.approx(batch_kl(free), rel=1e-5)
+    assert float(off_metrics["kl"]) == pytest.approx(batch_kl(off), rel=1e-5)  # one "kl" with or without a target
     one, _, one_metrics = update(1e-9)
     assert float(one_metrics["ppo_epochs"]) == 1  # one epoch always runs, then the KL is above 1e-9
     assert batch_kl(one) > 1e-9 and float(one_metrics["kl"]) == pytest.approx(batch_kl(one), rel=1e-5)

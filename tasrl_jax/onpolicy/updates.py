@@ -160,7 +160,8 @@ def update_multiplier(lagrange: LagrangeState, episode_cost, config) -> Lagrange
 def ppo_update(networks: OnPolicyNetworks, config, optimizer, policy_params, opt_state, data: PolicyData,
                multiplier, key) -> tuple[Any, Any, dict]:
     """ppo_epochs passes of clipped-ratio SGD over ppo_minibatches minibatches on the Lagrangian
-    advantage (Â_r − λ Â_C) / (1 + λ) (Â_r standardised, Â_C centred)."""
+    advantage (Â_r − λ Â_C) / (1 + λ) (Â_r standardised, Â_C centred). Metrics: the mean minibatch
+    loss, "kl" (KL(π_old ‖ π) over the whole batch after the update) and the epochs that ran."""
     advantage = standardise(data.advantage)
     cost_advantage = data.cost_advantage - jnp.mean(data.cost_advantage)
     advantage = (advantage - multiplier * cost_advantage) / (1.0 + multiplier)
@@ -182,15 +183,15 @@ def ppo_update(networks: OnPolicyNetworks, config, optimizer, policy_params, opt
         updates, state = optimizer.update(grads, state, params)
         return (optax.apply_updates(params, updates), state), (loss, kl)
 
+    def batch_kl(params):  # the "kl" metric either way: KL(π_old ‖ π) over the whole batch
+        return jnp.mean(gaussian_kl(old_mean, old_log_std, *networks.distribution(params, data.stats, data.obs)))
+
     if not config.ppo_target_kl:
-        (policy_params, opt_state), (losses, kls) = _epochs(
+        (policy_params, opt_state), (losses, _) = _epochs(
             minibatch_step, (policy_params, opt_state), rows, config.ppo_epochs, config.ppo_minibatches, key
         )
-        return policy_params, opt_state, {"policy_loss": jnp.mean(losses), "kl": jnp.mean(kls[-1]),
+        return policy_params, opt_state, {"policy_loss": jnp.mean(losses), "kl": batch_kl(policy_params),
                                           "ppo_epochs": jnp.float32(config.ppo_epochs)}
-
-    def batch_kl(params):
-        return jnp.mean(gaussian_kl(old_mean, old_log_std, *networks.distribution(params, data.stats, data.obs)))
 
     def epoch(carry, epoch_key):  # an epoch after the KL passed the target changes nothing
         params, state, stopped, kl, done, loss_sum = carry
