@@ -204,6 +204,9 @@ class SafetyConfig:
         safety rollouts, Q_est's regression input and target, π_safe's loss), so Q_est and Q_adv are
         read at the action the env executes (it clips) instead of extrapolated outside the box.
         False reproduces the public code's unclipped Gaussian.
+    critic_uniform_actions: the share of Q_est's regression actions drawn uniformly from the action box
+        instead of from π_safe (0 = Algorithm 1: all from π_safe), so Q_est learns how the risk depends
+        on the action, which π_safe's loss follows (tasrl_jax.tasrl.losses.critic_target).
     """
 
     hidden_sizes: tuple[int, ...] = (512, 512)
@@ -231,6 +234,7 @@ class SafetyConfig:
     eval_threshold: float = 0.8
     safe_action: str = "sample"
     clip_samples: bool = False
+    critic_uniform_actions: float = 0.0
 
     def __post_init__(self):
         for name in ("hidden_sizes", "vae_hidden_sizes"):
@@ -251,6 +255,7 @@ class SafetyConfig:
         _check_choice("lookahead_from", self.lookahead_from, LOOKAHEAD_FROM)
         _check_range("beta", self.beta, 0.0, 1.0)
         _check_range("eta", self.eta, 0.0, 1.0)
+        _check_range("critic_uniform_actions", self.critic_uniform_actions, 0.0, 1.0)
         if self.buffer_capacity < self.batch_size:
             raise ConfigError("buffer_capacity",
                               f"must be >= batch_size ({self.batch_size}), got {self.buffer_capacity}")

@@ -56,6 +56,35 @@ def test_critic_target_matches_a_hand_computed_look_ahead():
     np.testing.assert_allclose(short, np.asarray(batch.cost)[:, None] + q(s, a0), rtol=1e-6)
 
 
+def test_critic_target_uniform_rows_carry_their_own_action_into_the_target():
+    """uniform_share: that share of rows regresses at a uniform action, and their target reads Q_adv (and,
+    from the model, the look-ahead) at that action; share 0 is exactly Algorithm 1's target."""
+    n = 4000
+    obs = jnp.zeros((n, 2))
+    batch = SafetyTransition(obs=obs, action=jnp.zeros((n, 2)), next_obs=obs, cost=jnp.zeros(n),
+                             done=jnp.zeros(n, bool))
+    safe = lambda obs, key: jnp.full(obs.shape, 0.05)  # noqa: E731  (π_safe: one action, as a narrow policy)
+    heads = lambda obs, a: (obs.sum(-1) + a[:, 1])[:, None]  # noqa: E731  (Q_adv rises with a_y)
+    predict = lambda obs, a: obs + a  # noqa: E731
+    uniform = lambda key, shape: jax.random.uniform(key, shape + (2,), minval=-1.0, maxval=1.0)  # noqa: E731
+    plain = critic_target(batch, KEY, safe, heads, predict, lookahead=1)
+    for got, want in zip(critic_target(batch, KEY, safe, heads, predict, lookahead=1, uniform_share=0.0,
+                                       uniform_sample=uniform), plain):
+        np.testing.assert_array_equal(got, want)
+    for lookahead_from in ("next_obs", "model"):
+        action, target = critic_target(batch, KEY, safe, heads, predict, lookahead=1, lookahead_from=lookahead_from,
+                                       uniform_share=0.5, uniform_sample=uniform)
+        action, target = np.asarray(action), np.asarray(target)[:, 0]
+        drawn = np.any(action != 0.05, axis=-1)
+        assert 0.45 < drawn.mean() < 0.55
+        assert action[drawn].min() >= -1.0 and action[drawn].max() <= 1.0 and action[drawn].std() > 0.5
+        # y = Q_adv(s, a) + Q_adv(ŝ_1, 0.05) with ŝ_1 = ŝ_0 + 0.05, ŝ_0 = s' = 0 or, from the model, VAE(s, a) = a
+        start = 0.0 if lookahead_from == "next_obs" else action.sum(-1)
+        np.testing.assert_allclose(target, action[:, 1] + start + 0.15, rtol=1e-5, atol=1e-6)
+    with pytest.raises(Exception, match=r"critic_uniform_actions.*\[0.0, 1.0\].*1.5"):
+        SafetyConfig(critic_uniform_actions=1.5)
+
+
 def test_critic_target_look_ahead_from_the_model_follows_the_sampled_action():
     """Same probe, lookahead_from="model": ŝ_0 = VAE(s, a0) = s + a0 instead of the stored s'."""
     batch = batch_of()

@@ -48,6 +48,8 @@ def critic_target(
     predict: Callable,
     lookahead: int,
     lookahead_from: str = "next_obs",
+    uniform_share: float = 0.0,
+    uniform_sample: Callable | None = None,
 ) -> tuple[jax.Array, jax.Array]:
     """The Q_est regression input action a ~ π_safe(s) and the targets y, (N, A) and (N, heads).
 
@@ -57,11 +59,20 @@ def critic_target(
     lookahead_from "next_obs" (Algorithm 1, the public code): ŝ_0 is the stored s', which the stored
     action reached, so y depends on the fresh a only through Q_adv(s, a). "model": ŝ_0 = VAE(s, a),
     so the look-ahead follows a and y also carries where π_safe goes after it.
+
+    uniform_share: the share of rows whose a is uniform_sample(key, (N,)) instead of π_safe's sample.
+    π_safe's samples spread only its std (~0.1) around its mean, and there the a-dependence of y is far
+    below the noise of the stored C and s', so Q_est's action slope, which π_safe follows, is not
+    learned from data (docs/safety_stability.md); uniform rows show Q_est the whole action box.
     """
     if lookahead_from not in LOOKAHEAD_FROM:
         raise ValueError(f"lookahead_from must be one of {LOOKAHEAD_FROM}, got {lookahead_from!r}")
     keys = jax.random.split(key, lookahead + 1)
     action = safe_sample(batch.obs, keys[0])
+    if uniform_share > 0.0:  # keys folded in, so uniform_share 0 draws exactly what it always drew
+        share_key, draw_key = jax.random.split(jax.random.fold_in(key, 1))
+        uniform = jax.random.uniform(share_key, action.shape[:-1]) < uniform_share
+        action = jnp.where(uniform[:, None], uniform_sample(draw_key, action.shape[:-1]), action)
     target = batch.cost[:, None] + adversary_heads(batch.obs, action)
     state = batch.next_obs if lookahead_from == "next_obs" else predict(batch.obs, action)
     for k in range(1, lookahead + 1):

@@ -246,6 +246,8 @@ class SafetyTrainer:
             predict=lambda obs, a: nets.predict(vae_params, obs, a),
             lookahead=cfg.lookahead,
             lookahead_from=cfg.lookahead_from,
+            uniform_share=cfg.critic_uniform_actions,
+            uniform_sample=self.env.sample_action,
         )
         action = jax.lax.stop_gradient(action)
         # nets.q_values, as π_safe's loss and every reader of Q_est: it normalises the observations
