@@ -8,7 +8,8 @@ the nav env's exploring-start box and two uniform actions at each, and prints on
 of pairs that Q_est (max over heads) and Q_adv (max over heads) order alike (0.5 = chance), and, where
 π_safe's mean action points, with both critics, at states across the corridor at x = `--x`.
 
-    python train.py --env nav1 --num-envs 256 --seed 1 --out RUN --stage safety --set safety.num_iterations=10
+    python train.py --env nav1 --num-envs 256 --seed 1 --out RUN --stage safety --set safety.num_iterations=10 \
+        --set safety.critic_uniform_actions=0      # RUN holding task/, adversary/ and the threshold files
     python tools/qest_action_order.py RUN
 """
 
@@ -47,8 +48,7 @@ def report(run: str, states: int, x: float, seed: int) -> dict:
 
     ys = np.linspace(y0 + 0.1, y1 - 0.1, 9, dtype=np.float32)
     line = np.stack([np.full_like(ys, x), ys], -1)
-    mean, _ = nets.policy_module.apply(safety.params.policy, nets.normalise(jnp.asarray(line)))
-    mean = np.tanh(np.asarray(mean))
+    mean = np.asarray(nets.mode(safety.params.policy, jnp.asarray(line)))  # tanh(MLP), scaled to the box
     moves = {"down": (0.0, -1.0), "still": (0.0, 0.0), "up": (0.0, 1.0)}
     at = {name: np.tile(np.asarray(a, np.float32), (len(ys), 1)) for name, a in moves.items()}
     return {

@@ -61,9 +61,9 @@ def critic_target(
     so the look-ahead follows a and y also carries where π_safe goes after it.
 
     uniform_share: the share of rows whose a is uniform_sample(key, (N,)) instead of π_safe's sample.
-    π_safe's samples spread only its std (~0.1) around its mean, and there the a-dependence of y is far
-    below the noise of the stored C and s', so Q_est's action slope, which π_safe follows, is not
-    learned from data (docs/safety_stability.md); uniform rows show Q_est the whole action box.
+    π_safe's samples spread only its std (~0.1) around its mean, over which y moves with a by less than
+    a hundredth on nav1, so Q_est's action slope, which π_safe follows, is barely pinned by data
+    (docs/safety_stability.md); uniform rows show Q_est the whole action box.
     """
     if lookahead_from not in LOOKAHEAD_FROM:
         raise ValueError(f"lookahead_from must be one of {LOOKAHEAD_FROM}, got {lookahead_from!r}")
