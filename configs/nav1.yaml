@@ -104,7 +104,8 @@ safety:              # π_safe, Q_est, VAE: TAS-RL's Algorithm 1 (Table 3)
   # box. From π_safe's samples alone (std ~0.08) Q_est did not learn how the risk depends on the action,
   # and π_safe, which follows Q_est's action slope, fell from safety ratio 1.00 to 0.00-0.18 at iterations
   # 10-13 and 19 (seed 1) and 7, 15 and 17-19 (seed 2), driving into a wall from the start; with 0.5 no
-  # such fall after iteration 4 in 40 iterations on seeds 0-2 (docs/safety_stability.md).
+  # such fall after iteration 4 in 40 iterations on seeds 0-2 on the CPU; on an H200's three seeds one
+  # π_safe stayed unsafe for most of 40 iterations with it (docs/safety_stability.md).
   critic_uniform_actions: 0.5
   fork_every: 1              # fork at every behaviour step, as the paper
   # Changed from batch 64 and 2 updates per behaviour episode (public code): one iteration forks
