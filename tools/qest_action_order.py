@@ -25,10 +25,10 @@ import envs_mjx
 from tasrl_jax.runs import RunLayout, load_policy, load_safety
 
 
-def report(run: str, states: int, x: float, seed: int) -> dict:
+def report(run: str, states: int, x: float, seed: int, run_seed: int = 0) -> dict:
     layout = RunLayout(run)
-    adversary = load_policy(layout.adversary)
-    safety = load_safety(layout.safety, which="params", allow_unfinished=True)
+    adversary = load_policy(layout.adversary, seed=run_seed)  # the candidate the stage selected for that seed
+    safety = load_safety(layout.safety, seed_index=run_seed, which="params", allow_unfinished=True)
     env = envs_mjx.make(safety.config.env)
     if not hasattr(env, "explore_box"):
         raise SystemExit(f"{safety.config.env} has no exploring-start box to draw states from (nav1, nav2 have)")
@@ -52,7 +52,7 @@ def report(run: str, states: int, x: float, seed: int) -> dict:
     moves = {"down": (0.0, -1.0), "still": (0.0, 0.0), "up": (0.0, 1.0)}
     at = {name: np.tile(np.asarray(a, np.float32), (len(ys), 1)) for name, a in moves.items()}
     return {
-        "run": run, "iteration": safety.iteration, "pairs": states,
+        "run": run, "run_seed": run_seed, "iteration": safety.iteration, "pairs": states,
         "q_est_orders_like_q_adv": round(float(alike.mean()), 3),
         "corridor": {"x": x, "y": np.round(ys, 2).tolist(), "pi_safe_mean_action": np.round(mean, 2).tolist(),
                      **{f"q_est_{name}": np.round(q_est(line, a), 3).tolist() for name, a in at.items()},
@@ -66,10 +66,15 @@ def main(argv=None):
     parser.add_argument("--states", type=int, default=400, help="states drawn, one action pair each (default 400)")
     parser.add_argument("--x", type=float, default=-50.0, help="x of the corridor line (default -50, the start)")
     parser.add_argument("--seed", type=int, default=0, help="numpy seed of the draws (default 0)")
+    parser.add_argument("--run-seed", type=int, default=0,
+                        help="which seed i of a --seeds N run folder to read, 0 ... N-1 (default 0)")
     args = parser.parse_args(argv)
     if args.states <= 0:
         parser.error(f"--states must be positive, got {args.states}")
-    print(json.dumps(report(args.run, args.states, args.x, args.seed)))
+    try:
+        print(json.dumps(report(args.run, args.states, args.x, args.seed, args.run_seed)))
+    except IndexError as error:  # --run-seed beyond the folder's seeds: the loaders name both
+        parser.error(str(error))
 
 
 if __name__ == "__main__":
