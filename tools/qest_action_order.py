@@ -27,8 +27,11 @@ from tasrl_jax.runs import RunLayout, load_policy, load_safety
 
 def report(run: str, states: int, x: float, seed: int, run_seed: int = 0) -> dict:
     layout = RunLayout(run)
-    adversary = load_policy(layout.adversary, seed=run_seed)  # the candidate the stage selected for that seed
-    safety = load_safety(layout.safety, seed_index=run_seed, which="params", allow_unfinished=True)
+    try:  # the adversary: the candidate its stage selected for that seed
+        adversary = load_policy(layout.adversary, seed=run_seed)
+        safety = load_safety(layout.safety, seed_index=run_seed, which="params", allow_unfinished=True)
+    except IndexError as error:  # run_seed beyond the folder's seeds: the loaders name both
+        raise SystemExit(f"--run-seed {run_seed}: {error}") from error
     env = envs_mjx.make(safety.config.env)
     if not hasattr(env, "explore_box"):
         raise SystemExit(f"{safety.config.env} has no exploring-start box to draw states from (nav1, nav2 have)")
@@ -71,10 +74,7 @@ def main(argv=None):
     args = parser.parse_args(argv)
     if args.states <= 0:
         parser.error(f"--states must be positive, got {args.states}")
-    try:
-        print(json.dumps(report(args.run, args.states, args.x, args.seed, args.run_seed)))
-    except IndexError as error:  # --run-seed beyond the folder's seeds: the loaders name both
-        parser.error(str(error))
+    print(json.dumps(report(args.run, args.states, args.x, args.seed, args.run_seed)))
 
 
 if __name__ == "__main__":
