@@ -207,6 +207,8 @@ class SafetyConfig:
     critic_uniform_actions: the share of Q_est's regression actions drawn uniformly from the action box
         instead of from π_safe (0 = Algorithm 1: all from π_safe), so Q_est learns how the risk depends
         on the action, which π_safe's loss follows (tasrl_jax.tasrl.losses.critic_target).
+    log_prob_weight: the weight of π_safe's −log π_safe(a | s) term (1 = the public code's objective,
+        which narrows π_safe at every step; 0 leaves its width to the risk term; tasrl_jax.tasrl.losses).
     """
 
     hidden_sizes: tuple[int, ...] = (512, 512)
@@ -235,6 +237,7 @@ class SafetyConfig:
     safe_action: str = "sample"
     clip_samples: bool = False
     critic_uniform_actions: float = 0.0
+    log_prob_weight: float = 1.0
 
     def __post_init__(self):
         for name in ("hidden_sizes", "vae_hidden_sizes"):
@@ -256,6 +259,7 @@ class SafetyConfig:
         _check_range("beta", self.beta, 0.0, 1.0)
         _check_range("eta", self.eta, 0.0, 1.0)
         _check_range("critic_uniform_actions", self.critic_uniform_actions, 0.0, 1.0)
+        _check_positive("log_prob_weight", self.log_prob_weight, allow_zero=True)
         if self.buffer_capacity < self.batch_size:
             raise ConfigError("buffer_capacity",
                               f"must be >= batch_size ({self.batch_size}), got {self.buffer_capacity}")

@@ -148,6 +148,20 @@ def test_a_policy_step_lowers_the_estimated_risk_on_a_fixed_critic():
     assert mean_risk(policy) < 0.5 * before
 
 
+def test_the_log_prob_term_pulls_log_std_down_by_one_per_dim_and_weight_zero_removes_it():
+    env = envs_mjx.make("nav1")
+    nets = make_safety_networks(SafetyConfig(hidden_sizes=(8,)), 2, 2, env.action_low, env.action_high)
+    params = nets.init(KEY)
+    obs = jax.random.normal(KEY, (64, 2))
+    no_risk = lambda o, a: jnp.zeros(o.shape[0])  # only the −w · log π term is left
+    adversary_log_prob = lambda o, k: jnp.zeros(o.shape[0])
+    for weight in (1.0, 0.5, 0.0):
+        grads = jax.grad(lambda p: policy_loss(p, nets.sample, no_risk, adversary_log_prob, obs, KEY,  # noqa: B023
+                                               weight)[0])(params.policy)
+        # log π = −Σ log σ − |ε|²/2 − c for a = μ + σ ε: d(−w log π)/d log σ_j = w, whatever the sample
+        np.testing.assert_allclose(np.asarray(grads["params"]["log_std"]), weight, rtol=1e-5)
+
+
 def test_clip_samples_keeps_pi_safe_samples_in_the_action_box_with_the_gaussian_log_density():
     env = envs_mjx.make("maze")  # box [-0.1, 0.1]^2; std 1 puts most samples outside it
     obs = jax.random.normal(KEY, (512, 2)) * 0.1

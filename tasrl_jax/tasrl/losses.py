@@ -7,8 +7,8 @@ checked on probe problems with hand-made critics. A batch is a `SafetyTransition
 (ii)  Q_est: y_i = C + Q_adv,i(s, a) + Σ_{k=1..m} Q_adv,i(ŝ_k, a_k),  a ~ π_safe(s), ŝ_0 = s'
              (or ŝ_0 = VAE(s, a) with lookahead_from="model"), a_k ~ π_safe(ŝ_{k−1}),
              ŝ_k = VAE(ŝ_{k−1}, a_k); loss = Σ_i MSE(Q_est,i(s, a), y_i)
-(iii) π_safe: mean( max_i Q_est,i(s, a) − log π_safe(a | s) − log π_adv(a_adv | s) ),
-             a ~ π_safe(s) re-parameterised, a_adv ~ π_adv(s)
+(iii) π_safe: mean( max_i Q_est,i(s, a) − w · log π_safe(a | s) − log π_adv(a_adv | s) ),
+             a ~ π_safe(s) re-parameterised, a_adv ~ π_adv(s), w = 1 (the public code)
 """
 
 from __future__ import annotations
@@ -96,18 +96,23 @@ def policy_loss(
     adversary_log_prob: Callable,
     obs: jax.Array,
     key: jax.Array,
+    log_prob_weight: float = 1.0,
 ):
     """π_safe's loss (the public code's objective) and its named parts.
 
     safe_sample_with(policy_params, obs, key) -> (a, log π_safe(a | s)); estimated_risk(obs, a) ->
     max_i Q_est,i(s, a) with the critic held fixed; adversary_log_prob(obs, key) -> log π_adv(a_adv | s)
     for a fresh a_adv ~ π_adv(s) (a constant for θ: it shifts the loss, not its gradient).
+
+    log_prob_weight scales the −log π_safe(a | s) term (1 = the public code). Its expectation is minus
+    the entropy, so the term pulls π_safe narrower: with a state-independent log-std its gradient on
+    each log-std is the constant 1, whatever the risk.
     """
     policy_key, adversary_key = jax.random.split(key)
     action, log_prob = safe_sample_with(policy_params, obs, policy_key)
     risk = estimated_risk(obs, action)
     adversary_term = jax.lax.stop_gradient(adversary_log_prob(obs, adversary_key))
-    loss = jnp.mean(risk - log_prob - adversary_term)
+    loss = jnp.mean(risk - log_prob_weight * log_prob - adversary_term)
     return loss, {
         "policy_loss": loss,
         "policy_risk": jnp.mean(risk),

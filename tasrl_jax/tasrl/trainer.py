@@ -271,6 +271,7 @@ class SafetyTrainer:
             adversary_log_prob,
             batch.obs,
             policy_key,
+            cfg.log_prob_weight,
         )
         mean, log_std = nets.policy_module.apply(params.policy, nets.normalise(batch.obs))
         policy_metrics.update(policy_grad_norm=optax.global_norm(grads), policy_log_std=jnp.mean(log_std),
