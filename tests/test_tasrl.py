@@ -156,8 +156,8 @@ def test_the_log_prob_term_pulls_log_std_down_by_one_per_dim_and_weight_zero_rem
     no_risk = lambda o, a: jnp.zeros(o.shape[0])  # only the −w · log π term is left
     adversary_log_prob = lambda o, k: jnp.zeros(o.shape[0])
     for weight in (1.0, 0.5, 0.0):
-        grads = jax.grad(lambda p: policy_loss(p, nets.sample, no_risk, adversary_log_prob, obs, KEY,  # noqa: B023
-                                               weight)[0])(params.policy)
+        grads = jax.grad(lambda p, w: policy_loss(p, nets.sample, no_risk, adversary_log_prob, obs, KEY, w)[0])(
+            params.policy, weight)
         # log π = −Σ log σ − |ε|²/2 − c for a = μ + σ ε: d(−w log π)/d log σ_j = w, whatever the sample
         np.testing.assert_allclose(np.asarray(grads["params"]["log_std"]), weight, rtol=1e-5)
 
