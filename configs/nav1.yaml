@@ -100,6 +100,15 @@ safety:              # π_safe, Q_est, VAE: TAS-RL's Algorithm 1 (Table 3)
   vae_beta_kl: 0.0           # Algorithm 1's VAE: 0 reproduces the public code (a deterministic auto-encoder)
   critic_lr: 3.0e-4
   lookahead: 2               # m, Algorithm 1's look-ahead
+  # Changed from "next_obs" (Algorithm 1, the public code), as the maze: the look-ahead starts at VAE(s, a) for
+  # Q_est's sampled a, so the target sees where that action leads, not only Q_adv(s, a). On an H200's three
+  # seeds (40 iterations, two sets of task, adversary and threshold) one π_safe stayed unsafe from
+  # iteration 8 to 40 with "next_obs" and the uniform rows; with "model" and clipped samples none of the six
+  # fell below 0.97 after iteration 5 (docs/safety_stability.md, "The look-ahead from the model").
+  lookahead_from: model
+  # Changed from the public code's unclipped Gaussian, as the maze: π_safe's samples are clipped into the
+  # action box before Q_est, Q_adv or its loss read them, so no critic is read where it only extrapolates.
+  clip_samples: true
   # Changed from Algorithm 1 (every Q_est regression action a ~ π_safe): half of them uniform in the action
   # box. From π_safe's samples alone (std ~0.08) Q_est did not learn how the risk depends on the action,
   # and π_safe, which follows Q_est's action slope, fell from safety ratio 1.00 to 0.00-0.18 at iterations
