@@ -102,9 +102,9 @@ safety:              # π_safe, Q_est, VAE: TAS-RL's Algorithm 1 (Table 3)
   lookahead: 2               # m, Algorithm 1's look-ahead
   # Changed from "next_obs" (Algorithm 1, the public code), as the maze: the look-ahead starts at VAE(s, a) for
   # Q_est's sampled a, so the target sees where that action leads, not only Q_adv(s, a). On an H200's three
-  # seeds (40 iterations, two sets of task, adversary and threshold) one π_safe stayed unsafe from
-  # iteration 8 to 40 with "next_obs" and the uniform rows; with "model" and clipped samples none of the six
-  # fell below 0.97 after iteration 5 (docs/safety_stability.md, "The look-ahead from the model").
+  # seeds (two sets of task, adversary and threshold) one π_safe of each set fell at iteration 6-8 and
+  # stayed unsafe to the end with "next_obs" and the uniform rows; with "model" and clipped samples none
+  # of the six fell below 0.97 after iteration 5 in 40 (docs/safety_stability.md, last section).
   lookahead_from: model
   # Changed from the public code's unclipped Gaussian, as the maze: π_safe's samples are clipped into the
   # action box before Q_est, Q_adv or its loss read them, so no critic is read where it only extrapolates.
@@ -114,7 +114,8 @@ safety:              # π_safe, Q_est, VAE: TAS-RL's Algorithm 1 (Table 3)
   # and π_safe, which follows Q_est's action slope, fell from safety ratio 1.00 to 0.00-0.18 at iterations
   # 10-13 and 19 (seed 1) and 7, 15 and 17-19 (seed 2), driving into a wall from the start; with 0.5 no
   # such fall after iteration 4 in 40 iterations on seeds 0-2 on the CPU; on an H200's three seeds one
-  # π_safe stayed unsafe for most of 40 iterations with it (docs/safety_stability.md).
+  # π_safe stayed unsafe for most of 40 iterations with it and the look-ahead from s', which
+  # lookahead_from above fixes (docs/safety_stability.md).
   critic_uniform_actions: 0.5
   fork_every: 1              # fork at every behaviour step, as the paper
   # Changed from batch 64 and 2 updates per behaviour episode (public code): one iteration forks
