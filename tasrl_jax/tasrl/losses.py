@@ -106,7 +106,7 @@ def policy_loss(
 
     log_prob_weight scales the −log π_safe(a | s) term (1 = the public code). Its expectation is minus
     the entropy, so the term pulls π_safe narrower: with a state-independent log-std its gradient on
-    each log-std is the constant 1, whatever the risk.
+    each log-std is the constant log_prob_weight, whatever the risk.
     """
     policy_key, adversary_key = jax.random.split(key)
     action, log_prob = safe_sample_with(policy_params, obs, policy_key)
