@@ -1,18 +1,23 @@
 """The CI-sized nav1 pipeline (conftest TINY, seed 0) computes the numbers recorded in
 tests/data/tiny_nav1_pipeline.json (made by tools/record_tiny_pipeline.py): a refactoring of the stages,
 the driver or the run folder must leave every recorded metric, T_shield and the summary as they were
-(columns added since may be new; the recorded ones may not change)."""
+(columns added since may be new; the recorded ones may not change). XLA's CPU arithmetic differs between
+processor models, so each model has its own record; on a model without one the test is skipped, naming it."""
 
-import json
 import sys
 from pathlib import Path
 
+import pytest
+
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tools"))
-from record_tiny_pipeline import OUT, numbers  # noqa: E402
+from record_tiny_pipeline import numbers, processor, records  # noqa: E402
 
 
 def test_the_tiny_pipeline_computes_the_recorded_numbers(tiny_nav1_run):
-    recorded = json.loads(OUT.read_text())
+    recorded = records().get(processor())
+    if recorded is None:
+        pytest.skip(f"no record for this processor ({processor()!r}; recorded: {sorted(records())}): "
+                    "run tools/record_tiny_pipeline.py at the commit before a change to add one")
     now = numbers(tiny_nav1_run)
     for stage in ("task", "adversary", "safety"):
         assert len(now[stage]) == len(recorded[stage]), stage

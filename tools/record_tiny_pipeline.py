@@ -8,6 +8,12 @@ tests/data/tiny_nav1_pipeline.json, which tests/test_pipeline_numbers.py holds t
 The record is what a refactoring must not change: every stage's metrics.csv (timings left out),
 threshold.json and summary.json. A change that alters the numbers on purpose re-records them and says
 why in its commit.
+
+XLA's CPU code differs between processors (vector widths, instruction sets), and an RL run turns a
+last-bit difference into another run, so the file holds one record per processor model
+(/proc/cpuinfo's "model name"). Recording adds this processor's; where its numbers changed, the other
+processors' records are stale and dropped: the test skips, naming the model, on a processor without a
+record.
 """
 
 from __future__ import annotations
@@ -15,6 +21,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import platform
 import sys
 import tempfile
 from pathlib import Path
@@ -24,6 +31,21 @@ OUT = ROOT / "tests" / "data" / "tiny_nav1_pipeline.json"
 # Wall-clock columns differ run to run; everything else is computed.
 TIMING = ("steps_per_second", "safety_steps_per_second", "forks_per_second", "wall_time_s")
 STAGES = ("task", "adversary", "safety")
+
+
+def processor() -> str:
+    """The processor model the records are keyed by."""
+    cpuinfo = Path("/proc/cpuinfo")
+    if cpuinfo.exists():
+        for line in cpuinfo.read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    return platform.processor() or platform.machine()
+
+
+def records() -> dict:
+    """Processor model -> the numbers recorded on it."""
+    return json.loads(OUT.read_text()) if OUT.exists() else {}
 
 
 def numbers(run: Path) -> dict:
@@ -56,9 +78,15 @@ def main(argv=None) -> int:
             return 1
     else:
         run = Path(args.run)
+    here, now, kept = processor(), numbers(run), records()
+    if kept.get(here, now) != now:
+        dropped = sorted(set(kept) - {here})
+        kept = {}
+        print(f"the numbers changed on {here!r}: dropping the records of {dropped or 'no other processor'}")
+    kept[here] = now
     OUT.parent.mkdir(parents=True, exist_ok=True)
-    OUT.write_text(json.dumps(numbers(run), indent=1) + "\n")
-    print(f"wrote {OUT}")
+    OUT.write_text(json.dumps(kept, indent=1) + "\n")
+    print(f"wrote {OUT} ({here!r}; records for {sorted(kept)})")
     return 0
 
 
