@@ -209,6 +209,9 @@ class SafetyConfig:
         on the action, which π_safe's loss follows (tasrl_jax.tasrl.losses.critic_target).
     log_prob_weight: the weight of π_safe's −log π_safe(a | s) term (1 = the public code's objective,
         which narrows π_safe at every step; 0 leaves its width to the risk term; tasrl_jax.tasrl.losses).
+    policy_warmup_iterations: iterations whose updates fit the VAE and Q_est but leave π_safe as it is
+        (0 = Algorithm 1: π_safe learns from the first update). Until the VAE has fitted, the look-ahead
+        it predicts, and so Q_est's target and π_safe's gradient, are noise (docs/safety_stability.md).
     """
 
     hidden_sizes: tuple[int, ...] = (512, 512)
@@ -238,6 +241,7 @@ class SafetyConfig:
     clip_samples: bool = False
     critic_uniform_actions: float = 0.0
     log_prob_weight: float = 1.0
+    policy_warmup_iterations: int = 0
 
     def __post_init__(self):
         for name in ("hidden_sizes", "vae_hidden_sizes"):
@@ -260,6 +264,7 @@ class SafetyConfig:
         _check_range("eta", self.eta, 0.0, 1.0)
         _check_range("critic_uniform_actions", self.critic_uniform_actions, 0.0, 1.0)
         _check_positive("log_prob_weight", self.log_prob_weight, allow_zero=True)
+        _check_positive("policy_warmup_iterations", self.policy_warmup_iterations, allow_zero=True)
         if self.buffer_capacity < self.batch_size:
             raise ConfigError("buffer_capacity",
                               f"must be >= batch_size ({self.batch_size}), got {self.buffer_capacity}")

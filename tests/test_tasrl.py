@@ -7,7 +7,7 @@ import pytest
 
 import envs_mjx
 from probe_envs import Drift
-from tasrl_jax.config import SACConfig, SafetyConfig, load_config
+from tasrl_jax.config import ConfigError, SACConfig, SafetyConfig, load_config
 from tasrl_jax.perturb import perturb
 from tasrl_jax.replay import replay_add_masked, replay_init
 from tasrl_jax.sac.networks import SACParams, make_sac_networks
@@ -453,6 +453,34 @@ def test_update_fits_q_est_where_the_policy_and_the_shield_read_it():
     action = safety_net.mode(state.params.policy, obs)
     q = safety_net.q_values(state.params.critic, obs, action)
     np.testing.assert_allclose(np.asarray(q), np.repeat(np.asarray(cost)[:, None], 2, axis=1), atol=0.1)
+
+
+def test_the_policy_warm_up_fits_the_vae_and_q_est_and_leaves_pi_safe_as_it_was():
+    """policy_warmup_iterations 1: the first iteration's updates move the VAE and Q_est but not π_safe or
+    its optimiser state; the second moves π_safe too."""
+    env = envs_mjx.make("nav1")
+    cfg = SafetyConfig(hidden_sizes=(16,), vae_hidden_sizes=(8,), batch_size=8, updates_per_iteration=2,
+                       buffer_capacity=20_000, policy_warmup_iterations=1)
+    sizes = (2, 2, env.action_low, env.action_high)
+    safety_net = make_safety_networks(cfg, *sizes, observation_scale=env.observation_scale)
+    sac_net = make_sac_networks(SACConfig(hidden_sizes=(8,)), *sizes, observation_scale=env.observation_scale)
+    trainer = SafetyTrainer(cfg, 2, env, env.default_params(), safety_net, sac_net, sac_net)
+    agents = SACParams(*sac_net.init(KEY))
+    start = trainer.init(KEY, FrozenAgents(agents, agents))
+    iteration = jax.jit(lambda runner: trainer.iteration(runner)[0])
+    first = iteration(start)
+    second = iteration(first)
+
+    def same(a, b):
+        return all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+
+    assert same(first.state.params.policy, start.state.params.policy)
+    assert same(first.state.policy_opt_state, start.state.policy_opt_state)
+    assert not same(first.state.params.vae, start.state.params.vae)
+    assert not same(first.state.params.critic, start.state.params.critic)
+    assert not same(second.state.params.policy, first.state.params.policy)
+    with pytest.raises(ConfigError, match="policy_warmup_iterations"):
+        SafetyConfig(policy_warmup_iterations=-1)
 
 
 def test_the_summary_warns_when_the_shield_blocks_the_task_policy():

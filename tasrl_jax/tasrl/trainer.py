@@ -226,8 +226,10 @@ class SafetyTrainer:
     def adversary_heads(self, frozen: FrozenAgents):
         return lambda obs, action: self.adversary_networks.q_values(frozen.adversary.critic, obs, action)
 
-    def update(self, state: SafetyTrainingState, frozen: FrozenAgents, batch: SafetyTransition, key):
-        """One VAE, one Q_est and one π_safe step on `batch`, in that order."""
+    def update(self, state: SafetyTrainingState, frozen: FrozenAgents, batch: SafetyTransition, key,
+               train_policy=True):
+        """One VAE, one Q_est and one π_safe step on `batch`, in that order; `train_policy` False (a
+        traced bool) keeps π_safe and its optimiser state as they were (the warm-up)."""
         cfg, nets = self.config, self.networks
         vae_key, target_key, policy_key = jax.random.split(key, 3)
         params = state.params
@@ -278,6 +280,12 @@ class SafetyTrainer:
                               policy_mean_saturated=jnp.mean(jnp.abs(mean) > 0.99))
         updates, policy_opt_state = self._optimizer(cfg.lr).update(grads, state.policy_opt_state, params.policy)
         policy_params = optax.apply_updates(params.policy, updates)
+        if train_policy is not True:
+            def keep(new, old):
+                return jnp.where(train_policy, new, old)
+
+            policy_params = jax.tree.map(keep, policy_params, params.policy)
+            policy_opt_state = jax.tree.map(keep, policy_opt_state, state.policy_opt_state)
 
         new_state = SafetyTrainingState(
             params=SafetyParams(policy=policy_params, critic=critic_params, vae=vae_params),
@@ -293,10 +301,13 @@ class SafetyTrainer:
         states, sources, behaviour_costs, behaviour_valid = self.behaviour(frozen, behaviour_key)
         batch, valid = self.safety_rollouts(runner.state.params.policy, states, safety_key)
         buffer = replay_add_masked(runner.buffer, batch, valid)
+        warmup = self.config.policy_warmup_iterations
+        train_policy = True if warmup == 0 else runner.iteration >= warmup
 
         def one_update(state, k):
             sample_key, step_key = jax.random.split(k)
-            return self.update(state, frozen, replay_sample(buffer, sample_key, self.config.batch_size), step_key)
+            drawn = replay_sample(buffer, sample_key, self.config.batch_size)
+            return self.update(state, frozen, drawn, step_key, train_policy)
 
         state, losses = jax.lax.scan(
             one_update, runner.state, jax.random.split(update_key, self.config.updates_per_iteration)
