@@ -2,12 +2,13 @@
 on through costs, so π_safe plays bounded forks, the threshold tool reads cost onsets and the summary
 reports episode costs.
 
-The budgets are tiny (4 envs, 20 SAC iterations, one safety iteration, 2-16 episodes per evaluation) and
+The budgets are tiny (4 envs, 20 SAC iterations, one safety iteration, 2-4 episodes per evaluation) and
 the episodes are cut to 300 steps: MJX steps the car at ~80 env-steps/s on a 2-core CPU, so every
 1 000-step episode program would run for minutes. Under uniform random actions an eighth of 300-step
 episodes enter a hazard (tools/car_cost_onsets.py: 4 of 32, the first at step 102), so the collection
-plays 16 episodes of the barely trained policies to see cost onsets. Nothing here is a learned result:
-the test shows every stage runs on this env and writes what it should.
+plays 48 episodes of the barely trained policies to see cost onsets: none in 16 has odds of 12 % at an
+eighth (seen on one processor, whose arithmetic takes other trajectories), none in 48 of 0.2 %. Nothing
+here is a learned result: the test shows every stage runs on this env and writes what it should.
 """
 
 import csv
@@ -31,7 +32,7 @@ BUDGET = [
     "--set", "safety.num_iterations=1", "--set", "safety.hidden_sizes=[32,32]", "--set", "safety.vae_hidden_sizes=[32]",
     "--set", "safety.updates_per_iteration=4", "--set", "safety.eval_episodes=4",
     "--set", f"safety.fork_every={FORK_EVERY}", "--set", f"safety.safety_horizon={HORIZON}",
-    "--set", "threshold.episodes=16", "--set", "threshold.sweep_points=1", "--set", "threshold.sweep_episodes=2",
+    "--set", "threshold.episodes=48", "--set", "threshold.sweep_points=1", "--set", "threshold.sweep_episodes=2",
     "--set", "threshold.summary_episodes=2",
 ]
 
