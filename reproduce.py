@@ -6,7 +6,7 @@
     python reproduce.py --only tables                    # re-render results/paper/ from saved sweeps
 
 Layout: RUNS/<env>/ is one run folder of every seed (`train.py --env E --seeds N`: each stage trains
-the N seeds in one program, seed i being the run of seed i alone): the TAS-RL pipeline (task/,
+the N seeds in one program, seed i with the keys of the run of seed i alone): the TAS-RL pipeline (task/,
 adversary/, safety/, each seed's threshold and summary files) and every baseline (<algo>/) beside it;
 seed i's agents are evaluated under seed i's π_adv. Sweeps (`eval.py --all-seeds`) go to
 RUNS/results/<env>/, the tables to OUT/<env>/ (default results/paper/): perturbation (Tables 6-8, with

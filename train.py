@@ -247,7 +247,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--num-envs", type=int, default=None, help="parallel envs per seed (config num_envs)")
     parser.add_argument("--seeds", type=int, default=None,
                         help="N seeds in every stage, one program each (config num_seeds): seed i is the run of "
-                             "--seed + i alone; seed i > 0 writes threshold_s<i>.json and summary_s<i>.json")
+                             "--seed + i alone (equal up to float rounding); seed i > 0 writes "
+                             "threshold_s<i>.json and summary_s<i>.json")
     parser.add_argument("--seed", type=int, default=None, help="root RNG seed (config seed)")
     compilation_cache.add_argument(parser)
     parser.add_argument(
