@@ -104,17 +104,11 @@ safety:              # π_safe, Q_est, VAE: TAS-RL's Algorithm 1 (Table 3)
   # Q_est's sampled a, so the target sees where that action leads, not only Q_adv(s, a). On an H200's three
   # seeds (two sets of task, adversary and threshold) one π_safe of each set fell at iteration 6-8 and
   # stayed unsafe to the end with "next_obs" and the uniform rows; with "model" and clipped samples none
-  # of the six fell below 0.97 after iteration 5 in 40 (docs/safety_stability.md, last section).
+  # of the six fell below 0.97 after iteration 5 in 40 (docs/safety_stability.md, fifth section).
   lookahead_from: model
   # Changed from the public code's unclipped Gaussian, as the maze: π_safe's samples are clipped into the
   # action box before Q_est, Q_adv or its loss read them, so no critic is read where it only extrapolates.
   clip_samples: true
-  # Added to Algorithm 1: the first 3 iterations' updates fit the VAE and Q_est and leave π_safe as it was
-  # initialised. Updated from the first step, π_safe follows a Q_est whose look-ahead comes from a VAE still
-  # at loss 1-80 (0.1-0.2 by iteration 4), and it fell from safety ratio 1.00 to 0.00 at iteration 3 on this
-  # CPU (seed 0) and at 3-5 in 3 of 6 seed-runs on an H200; held for 3 iterations, seeds 0-2 on this CPU read
-  # 1.00 from their first update to iteration 40 but for one fall of seed 1 at 32-34 (docs/safety_stability.md).
-  policy_warmup_iterations: 3
   # Changed from Algorithm 1 (every Q_est regression action a ~ π_safe): half of them uniform in the action
   # box. From π_safe's samples alone (std ~0.08) Q_est did not learn how the risk depends on the action,
   # and π_safe, which follows Q_est's action slope, fell from safety ratio 1.00 to 0.00-0.18 at iterations
