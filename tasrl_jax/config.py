@@ -210,8 +210,8 @@ class SafetyConfig:
     log_prob_weight: the weight of π_safe's −log π_safe(a | s) term (1 = the public code's objective,
         which narrows π_safe at every step; 0 leaves its width to the risk term; tasrl_jax.tasrl.losses).
     policy_warmup_iterations: iterations whose updates fit the VAE and Q_est but leave π_safe as it is
-        (0 = Algorithm 1: π_safe learns from the first update). Until the VAE has fitted, the look-ahead
-        it predicts, and so Q_est's target and π_safe's gradient, are noise (docs/safety_stability.md).
+        (0 = Algorithm 1: π_safe learns from the first update), so π_safe's first step follows a fitted
+        model; 3 did not stop nav1's early falls (docs/safety_stability.md, last section).
     """
 
     hidden_sizes: tuple[int, ...] = (512, 512)

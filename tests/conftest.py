@@ -49,9 +49,6 @@ TINY = [
     "--set", "adversary.checkpoint_every=0", "--set", "adversary.eval_every=0",
     "--set", "safety.num_iterations=2", "--set", "safety.hidden_sizes=[64,64]",
     "--set", "safety.updates_per_iteration=8", "--set", "safety.eval_episodes=50",
-    # π_safe learns from the first of its two iterations (nav1's config holds it for 3; the warm-up has its
-    # own test in test_tasrl.py)
-    "--set", "safety.policy_warmup_iterations=0",
 ]
 
 

@@ -14,9 +14,10 @@ from record_tiny_pipeline import numbers, processor, records  # noqa: E402
 
 
 def test_the_tiny_pipeline_computes_the_recorded_numbers(tiny_nav1_run):
-    recorded = records().get(processor())
+    here, kept = processor(), records()
+    recorded = kept.get(here)
     if recorded is None:
-        pytest.skip(f"no record for this processor ({processor()!r}; recorded: {sorted(records())}): "
+        pytest.skip(f"no record for this processor ({here!r}; recorded: {sorted(kept)}): "
                     "run tools/record_tiny_pipeline.py at the commit before a change to add one")
     now = numbers(tiny_nav1_run)
     for stage in ("task", "adversary", "safety"):
