@@ -25,7 +25,7 @@ import jax.numpy as jnp
 from tasrl_jax import checkpoint as ckpt
 from tasrl_jax.baselines.trainer import make_act_fns
 from tasrl_jax.config import BASELINE_ALGORITHMS, ONPOLICY_ALGORITHMS
-from tasrl_jax.runs import RunLayout, load_baseline, load_policy, load_shield
+from tasrl_jax.runs import RunLayout, load_baseline, load_policy, load_shield, selected_index
 from tasrl_jax.shield import check_safe_action
 
 
@@ -120,8 +120,8 @@ def _load_baseline_agent(algo: str, env_dir: Path, seed_index: int | None = None
     run_dir = RunLayout(env_dir).stage(algo)
     if not run_dir.is_dir():
         raise FileNotFoundError(f"no run folder {run_dir}: run `python train.py --env <env> --algo {algo}`")
-    seed_index = 0 if seed_index is None else seed_index  # a baseline run keeps no selected seed
-    trainer, params, meta, saved_algo, config = load_baseline(run_dir, seed_index)
+    seed_index = 0 if seed_index is None else seed_index
+    trainer, params, meta, saved_algo, config = load_baseline(run_dir, selected_index(run_dir, seed_index))
     if saved_algo != algo:
         raise ckpt.CheckpointError(f"{run_dir} holds a {saved_algo!r} run, not {algo!r}")
     propose, correct = make_act_fns(algo, trainer.baseline_networks, trainer.baselines)

@@ -64,7 +64,9 @@ class SACConfig:
     candidates: policies of this stage trained per seed (one vmap over seeds x candidates); each seed's
         policy is the best of its candidates by its own objective (eval.json "selected_seeds": highest
         deterministic success for the task, violation rate for the adversary). SAC on a sparse cost
-        collapses on some seeds (docs/results.md), so the adversary trains a few and keeps the best.
+        collapses on some seeds (docs/results.md), so the adversary trains a few and keeps the best; the
+        task's value also applies to the baselines (each is the task section's SAC), so π_task's row and
+        theirs are selected alike.
     exploring_starts: share of training episodes (not evaluation ones) that start uniformly over the
         env's free space (envs_mjx.ExploringStarts) instead of its start distribution, so the critic
         also learns states the policy never reaches from the start — the shield evaluates Q_adv

@@ -234,15 +234,21 @@ def warn_unfinished(path: Path, iteration: int, num_iterations: int) -> None:
                       "allow_unfinished=True", stacklevel=3)
 
 
+def selected_index(stage_dir: str | Path, seed: int = 0) -> int:
+    """The stack index of the policy a SAC or baseline stage kept for the run's seed `seed`."""
+    path = Path(stage_dir)
+    return _selected_seed(path, ckpt.load_config_dict(path), seed)
+
+
 def _selected_seed(path: Path, saved: dict, seed: int) -> int:
     """The stack index of the policy the stage selected for the run's seed `seed`."""
     num_seeds = int(saved.get("config", {}).get("num_seeds", 1))
     if not 0 <= seed < num_seeds:
         raise IndexError(f"seed {seed} out of range: {path} holds {num_seeds} seed(s)")
     evaluation = path / EVAL_FILE
-    if not evaluation.exists():
+    if not evaluation.exists():  # unfinished: each seed's first candidate
         candidates = int(saved.get("config", {}).get(saved.get("section") or "", {}).get("candidates", 1))
-        return seed * candidates if saved.get("learner") == "sac" else seed
+        return seed * candidates if saved.get("learner") in ("sac", BASELINE_LEARNER) else seed
     try:
         data = json.loads(evaluation.read_text())
         return int(data["selected_seeds"][seed]) if "selected_seeds" in data else int(data.get("selected_seed", seed))
@@ -259,7 +265,9 @@ class LoadedBaseline(NamedTuple):
 
 
 def load_baseline(run_dir, seed_index: int = 0, step: int | None = None) -> LoadedBaseline:
-    """A baseline run folder (runs/<env>/<algo>) rebuilt from config.json and its latest checkpoint."""
+    """A baseline run folder (runs/<env>/<algo>) rebuilt from config.json and its latest checkpoint.
+    seed_index: the index in the stack of trained policies (num_seeds × task.candidates);
+    selected_index(run_dir, seed) gives the one the stage kept for the run's seed."""
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise FileNotFoundError(f"no baseline run folder {run_dir}")
@@ -268,10 +276,11 @@ def load_baseline(run_dir, seed_index: int = 0, step: int | None = None) -> Load
     if saved.get("learner") != BASELINE_LEARNER or algo not in BASELINE_ALGORITHMS:
         raise ckpt.CheckpointError(f"{run_dir / ckpt.CONFIG_FILE} is not a baseline run (learner "
                                    f"{saved.get('learner')!r}, algo {algo!r})")
-    if not 0 <= seed_index < config.num_seeds:
-        raise IndexError(f"seed_index {seed_index} out of range: {run_dir} holds {config.num_seeds} seed(s)")
+    trained = config.num_seeds * config.task.candidates  # each seed's candidates (baselines.train.run_baseline)
+    if not 0 <= seed_index < trained:
+        raise IndexError(f"seed_index {seed_index} out of range: {run_dir} holds {trained} trained policies")
     trainer = make_baseline_trainer(config, algo)
-    params = _restore_seed(run_dir, lambda key: params_of_state(trainer.init_training_state(key)), config.num_seeds,
+    params = _restore_seed(run_dir, lambda key: params_of_state(trainer.init_training_state(key)), trained,
                            seed_index, step)
     return LoadedBaseline(trainer, params, ckpt.read_meta(run_dir, step), algo, config)
 

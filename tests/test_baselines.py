@@ -26,6 +26,7 @@ from tasrl_jax.baselines import (
 from tasrl_jax.config import BASELINE_ALGORITHMS, ConfigError, config_to_dict, load_config
 from tasrl_jax.driver import compiled, eval_keys, seed_keys
 from tasrl_jax.progress import read_metrics
+from tasrl_jax.runs import load_baseline
 from tasrl_jax.sac import NonFiniteError
 from tasrl_jax.sac.losses import actor_loss
 
@@ -286,7 +287,7 @@ def test_recovery_policy_moves_towards_lower_risk():
 # --- training runs through the command line ------------------------------------------------------------
 TINY_ITERATIONS = 10
 TINY = [
-    "seed=0", "num_envs=8", "num_seeds=2", "task.hidden_sizes=[16, 16]", "task.batch_size=16",
+    "seed=0", "num_envs=8", "num_seeds=2", "task.candidates=1", "task.hidden_sizes=[16, 16]", "task.batch_size=16",
     f"task.num_iterations={TINY_ITERATIONS}", "task.log_every=5", "task.checkpoint_every=5", "task.eval_every=0",
     "task.warmup_iterations=2", "task.buffer_capacity=2000", "task.eval_episodes=4",
     "baselines.risk_hidden_sizes=[16, 16]", "baselines.recovery_hidden_sizes=[16, 16]", "baselines.sqrl_samples=4",
@@ -344,6 +345,28 @@ def test_algo_all_runs_sac_and_every_baseline_reusing_finished_and_resuming_part
     assert [c[0] for c in calls] == list(BASELINE_ALGORITHMS)
     assert {c[0]: c[2] for c in calls} == {algo: algo == "lr" for algo in BASELINE_ALGORITHMS}
     assert all(c[1] == tmp_path for c in calls)
+
+
+def test_a_baseline_trains_the_task_sections_candidates_and_loads_each_seeds_selected_one(tmp_path):
+    """task.candidates applies to the baselines as to π_task: num_seeds × candidates policies, each seed
+    evaluated through the one its stage kept (eval.json selected_seeds)."""
+    import train
+
+    out = tmp_path / "nav1"
+    args = ["--env", "nav1", "--algo", "rp", "--out", str(out)]
+    for item in [*TINY, "task.candidates=2"]:
+        args += ["--set", item]
+    assert train.main(args) == 0
+    evaluation = json.loads((out / "rp" / "eval.json").read_text())
+    assert len(evaluation["success_rate"]) == 4
+    assert [seed * 2 <= index < seed * 2 + 2 for seed, index in enumerate(evaluation["selected_seeds"])] == [True] * 2
+    (out / "rp" / "eval.json").write_text(json.dumps(dict(evaluation, selected_seeds=[1, 2])))
+    for seed, index in ((0, 1), (1, 2)):
+        agent = load_agent(out, "rp", seed_index=seed)
+        stacked = load_baseline(out / "rp", index).params
+        assert agent.info["seed_index"] == seed
+        jax.tree.map(np.testing.assert_array_equal, agent.params, stacked)
+    assert tasrl_jax.load_policy(out / "rp", seed=1).seed_index == 2
 
 
 @pytest.mark.parametrize("algo", BASELINE_ALGORITHMS)

@@ -24,7 +24,9 @@ def run_baseline(
 ) -> SACResult:
     """Train baseline `algo` into run_dir (usually runs/<env>/<algo>) with SAC's driver (run_sac):
     the same progress lines, metrics files, checkpoints, resume and NaN stop; seeds vmapped (and split
-    over the devices of `mesh`, tasrl_jax.distributed, as run_sac does)."""
+    over the devices of `mesh`, tasrl_jax.distributed, as run_sac does). Each seed trains the task
+    section's `candidates` and keeps the best by unperturbed success, as π_task does, so SAC's row and
+    the baselines' are selected alike."""
     trainer = make_baseline_trainer(config, algo, env=env)
     return run_sac(config, algo, run_dir, resume=resume, stop_after=stop_after, log=log, trainer=trainer, mesh=mesh,
-                   force_config=force_config)
+                   force_config=force_config, candidates=config.task.candidates)
