@@ -8,6 +8,11 @@ num_seeds: 1         # train.py --seeds 4 trains four seeds at once (vmap)
 
 task:                # π_task: SAC on the env reward
   objective: reward
+  # Added: 3 seeds in one vmap, the one with the higher deterministic success is π_task (SACConfig.candidates;
+  # the baselines train as many, each the task section's SAC). One SAC run at this budget can stall between the
+  # walls, reaching neither goal nor wall: seeds 1 and 2 of a 3-seed 128-env run on the AMD CPU did (0.00 success,
+  # 0.00 violations), while 5 of the 6 candidates of those two seeds reached the goal (docs/results.md).
+  candidates: 3
   hidden_sizes: [128, 128]   # public config
   activation: relu
   # Raw (x, y) in: dividing by the env's observation_scale (50, 5) made nav SAC learn slower

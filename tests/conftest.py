@@ -41,9 +41,10 @@ def _release_compiled_programs():
     gc.collect()
 
 
-# CI-sized budgets of a whole nav1 pipeline (seed 0); the run is shared by the tests that need one.
+# CI-sized budgets of a whole nav1 pipeline (seed 0); the run is shared by the tests that need one. One task
+# candidate (nav1 trains 3): the tests check the stages' plumbing, test_sac_train.py the candidates.
 TINY = [
-    "--num-envs", "32", "--seed", "0",
+    "--num-envs", "32", "--seed", "0", "--set", "task.candidates=1",
     "--set", "task.num_iterations=50", "--set", "task.log_every=25", "--set", "task.checkpoint_every=0",
     "--set", "task.eval_every=0", "--set", "adversary.num_iterations=50", "--set", "adversary.log_every=25",
     "--set", "adversary.checkpoint_every=0", "--set", "adversary.eval_every=0",

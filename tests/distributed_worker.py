@@ -32,7 +32,7 @@ from tasrl_jax.tasrl.trainer import FrozenAgents, make_safety_trainer
 # Tiny and seeded: 8 envs x 2 seeds (2 does not divide over 4 devices, so the envs are split),
 # 16-wide networks; 6 evaluation episodes (padded to 8 on 4 devices).
 TINY = [
-    "seed=0", "num_envs=8", "num_seeds=2",
+    "seed=0", "num_envs=8", "num_seeds=2", "task.candidates=1",
     "task.hidden_sizes=[16, 16]", "task.batch_size=32", "task.num_iterations=6", "task.log_every=6",
     "task.checkpoint_every=0", "task.eval_every=0", "task.eval_episodes=6", "task.buffer_capacity=512",
     "task.updates_per_iteration=2", "task.warmup_iterations=4",

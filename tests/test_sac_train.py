@@ -18,13 +18,13 @@ from tasrl_jax.evaluate import run_episodes
 from tasrl_jax.progress import read_metrics
 from tasrl_jax.sac import NonFiniteError, ResumeError, run_sac
 
-# CI-sized nav1 task run, seed 0: configs/nav1.yaml with 64 envs, 64-wide networks, batches of 128
+# CI-sized nav1 task run, seed 0: configs/nav1.yaml with 64 envs, one candidate, 64-wide networks, batches of 128
 # and 1500 iterations (97k env steps, 6000 updates; ~30 s on 2 cores). The resume test reuses its
 # compiled chunks and its halfway checkpoint.
 SEED = 0
 ITERATIONS = 1500
 NAV1_CI = [
-    f"seed={SEED}", "num_envs=64", "task.hidden_sizes=[64, 64]", "task.batch_size=128",
+    f"seed={SEED}", "num_envs=64", "task.candidates=1", "task.hidden_sizes=[64, 64]", "task.batch_size=128",
     f"task.num_iterations={ITERATIONS}", "task.log_every=250", f"task.checkpoint_every={ITERATIONS // 2}",
     f"task.eval_every={ITERATIONS}", "task.buffer_capacity=100000",
 ]
