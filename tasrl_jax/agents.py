@@ -186,8 +186,9 @@ def load_agent(env_dir, name: str, seed_index: int | None = None, safe_action: s
                **options) -> Agent:
     """The agent `name` trained under `env_dir`; ValueError for an unknown name, FileNotFoundError
     (naming the folder and what exists) for a missing run. seed_index: the run's training seed (None: 0),
-    played through the candidate its stage kept (eval.json "selected_seeds", SAC and the baselines). safe_action: TAS-RL's π_safe in the
-    shield (config.SAFE_ACTIONS; None: the run's safety.safe_action); the other agents have no π_safe and ignore it."""
+    played through the candidate its stage kept (eval.json "selected_seeds", SAC and the baselines).
+    safe_action: TAS-RL's π_safe in the shield (config.SAFE_ACTIONS; None: the run's safety.safe_action);
+    the other agents have no π_safe and ignore it."""
     if name not in AGENT_LOADERS:
         raise ValueError(f"unknown algorithm {name!r}; known: {', '.join(AGENT_LOADERS)}")
     if name == "tasrl":
