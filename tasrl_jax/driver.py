@@ -216,14 +216,19 @@ class ConfigChangedError(ValueError):
 
 def config_differences(saved: dict, config: Any, sections: tuple[str, ...], allowed=()) -> list[str]:
     """'key: old -> new' for every shared key (env, num_envs, seed, num_seeds) and every key of
-    `sections` (except `allowed`) where the saved config.json's config and `config` differ."""
+    `sections` (except `allowed`) where the saved config.json's config and `config` differ. A key that a
+    saved section lacks (added to the code after the run was saved) reads as the code's default, which
+    the run trained with."""
     old, new = saved.get("config", {}), config_to_dict(config)
+    defaults = config_to_dict(type(config)())
     differences = [f"{key}: {old.get(key)!r} -> {new[key]!r}"
                    for key in ("env", "num_envs", "seed", "num_seeds") if old.get(key) != new[key]]
     for name in sections:
+        saved_section = old.get(name)
         for key, value in new[name].items():
-            if key not in allowed and old.get(name, {}).get(key) != value:
-                differences.append(f"{name}.{key}: {old.get(name, {}).get(key)!r} -> {value!r}")
+            before = saved_section.get(key, defaults[name].get(key)) if isinstance(saved_section, dict) else None
+            if key not in allowed and before != value:
+                differences.append(f"{name}.{key}: {before!r} -> {value!r}")
     return differences
 
 
