@@ -165,7 +165,7 @@ baselines:           # RP, LR, RSPO, RCPO, SQRL, RRL-MF (tasrl_jax/baselines): e
   rspo_multiplier: 200.0        # Table 4: RSPO lambda (lambda_0 of the schedule decaying to 0)
   rcpo_multiplier: 50.0        # Table 4: RCPO lambda (initial)
   sqrl_multiplier: 100.0        # Table 4: SQRL lambda (its Lagrangian's initial nu)
-  # Not in Table 4 (the dual step): chosen so a multiplier could move by about its initial value over
+  # Not in Table 4 (the step of dual_rule: ascent): chosen so a multiplier could move by about its initial value over
   # 1000 x 4 = 4000 gradient steps at a constraint gap |E[Q_risk] - eps| of 0.3, the task stage's
   # length then. It now has 6000 x 4 = 24 000 steps, so a multiplier can move up to ~7x as far.
   multiplier_lr: 0.1
@@ -185,7 +185,10 @@ baselines:           # RP, LR, RSPO, RCPO, SQRL, RRL-MF (tasrl_jax/baselines): e
     pretrain_steps: 10000
     batch_size: 256
     violation_fraction: 0.3
-  # Recovery RL's dual updates differ and are not reproduced: it steps log(nu) of LR / SQRL and log(lambda)
-  # of RCPO with Adam at 0.1 x lr = 3e-5 (recovery_rl/sac.py:58-70, 255-271); ours is the projected ascent
-  # above. Its budget, 500 single-env episodes (scripts/maze.sh:7, --num_eps), is not ours either:
+  # Recovery RL's dual updates (recovery_rl/sac.py:58-70, 255-271): Adam at 0.1 x lr = 3e-5 on log(nu) of
+  # LR / SQRL and log(lambda) of RCPO, RCPO's from Q_risk of the replayed actions (dual_rule: ascent is the
+  # projected step of multiplier_lr above instead).
+  dual_rule: log_adam
+  log_multiplier_lr: 3.0e-5
+  # Its budget, 500 single-env episodes (scripts/maze.sh:7, --num_eps), is not ours either:
   # the baselines train with the task section's vectorised budget, as SAC does.

@@ -141,7 +141,7 @@ baselines:           # RP, LR, RSPO, RCPO, SQRL, RRL-MF (tasrl_jax/baselines): e
   rspo_multiplier: 2000.0        # Table 4: RSPO lambda (lambda_0 of the schedule decaying to 0)
   rcpo_multiplier: 5000.0        # Table 4: RCPO lambda (initial)
   sqrl_multiplier: 1000.0        # Table 4: SQRL lambda (its Lagrangian's initial nu)
-  # Not in Table 4 (the dual step): chosen so a multiplier can move by about its initial value over
+  # Not in Table 4 (the step of dual_rule: ascent): chosen so a multiplier can move by about its initial value over
   # the run's 1000 x 4 = 4000 gradient steps at a constraint gap |E[Q_risk] - eps| of 0.3.
   multiplier_lr: 2.0
   sqrl_samples: 100               # N actions of pi per state for the rejection sampling (our choice)
@@ -157,7 +157,10 @@ baselines:           # RP, LR, RSPO, RCPO, SQRL, RRL-MF (tasrl_jax/baselines): e
     pretrain_steps: 10000
     batch_size: 256
     violation_fraction: 0.0      # --pos_fraction unset (arg_utils.py:110-114): uniform batches
-  # Recovery RL's dual updates differ and are not reproduced: it steps log(nu) of LR / SQRL and log(lambda)
-  # of RCPO with Adam at 0.1 x lr = 3e-5 (recovery_rl/sac.py:58-70, 255-271); ours is the projected ascent
-  # above. Its budget, 400 single-env episodes (scripts/navigation2.sh:7, --num_eps), is not ours either:
+  # Recovery RL's dual updates (recovery_rl/sac.py:58-70, 255-271): Adam at 0.1 x lr = 3e-5 on log(nu) of
+  # LR / SQRL and log(lambda) of RCPO, RCPO's from Q_risk of the replayed actions (dual_rule: ascent is the
+  # projected step of multiplier_lr above instead).
+  dual_rule: log_adam
+  log_multiplier_lr: 3.0e-5
+  # Its budget, 400 single-env episodes (scripts/navigation2.sh:7, --num_eps), is not ours either:
   # the baselines train with the task section's vectorised budget, as SAC does.

@@ -39,6 +39,7 @@ ACTIVATIONS = ("relu", "tanh", "elu", "gelu", "swish")
 # π_safe's action in evaluation (SafetyConfig.safe_action): Algorithm 2's sample, or its mean.
 SAFE_ACTIONS = ("sample", "mean")
 LOOKAHEAD_FROM = ("next_obs", "model")  # tasrl_jax.tasrl.losses.critic_target
+DUAL_RULES = ("ascent", "log_adam")  # BaselinesConfig.dual_rule
 SAC_OBJECTIVES = ("reward", "cost")
 
 
@@ -341,6 +342,10 @@ class BaselinesConfig:
     rspo_multiplier: λ_0 of RSPO's schedule λ_t = λ_0 · max(0, 1 − t / T), T = all gradient steps.
     Multipliers are in env reward units: the losses apply task.reward_scale to them as to the reward.
     multiplier_lr: the dual-ascent step (not in Table 4).
+    dual_rule: how ν / λ of LR, RCPO and SQRL move: "ascent", the projected step above; or "log_adam",
+        Recovery RL's: Adam at log_multiplier_lr on log ν with the loss log ν · (ε_risk − E[Q_risk]), RCPO's
+        expectation over the replayed actions (recovery_rl/sac.py), so ν moves by about a factor
+        exp(log_multiplier_lr) per step.
     sqrl_samples: N actions drawn from π per state for SQRL's rejection sampling.
     recovery_hidden_sizes / recovery_lr: RRL-MF's recovery policy π_rec (it minimises Q_risk).
     offline: Recovery RL's offline safety phase of every Q_risk method (OfflineConfig).
@@ -358,6 +363,8 @@ class BaselinesConfig:
     rcpo_multiplier: float = 1000.0
     sqrl_multiplier: float = 5000.0
     multiplier_lr: float = 1.0
+    dual_rule: str = "ascent"  # stays: a run saved before the key existed trained with it (config_differences)
+    log_multiplier_lr: float = 3e-5
     sqrl_samples: int = 100
     recovery_hidden_sizes: tuple[int, ...] = (256, 256)
     recovery_lr: float = 3e-4
@@ -371,13 +378,17 @@ class BaselinesConfig:
             for size in sizes:
                 _check_positive(name, size)
         _check_choice("risk_activation", self.risk_activation, ACTIVATIONS)
-        for name in ("risk_lr", "recovery_lr", "multiplier_lr", "sqrl_samples"):
+        for name in ("risk_lr", "recovery_lr", "multiplier_lr", "log_multiplier_lr", "sqrl_samples"):
             _check_positive(name, getattr(self, name))
+        _check_choice("dual_rule", self.dual_rule, DUAL_RULES)
         _check_range("risk_tau", self.risk_tau, 0.0, 1.0, low_open=True)
         _check_range("risk_discount", self.risk_discount, 0.0, 1.0, high_open=True)
         _check_range("risk_threshold", self.risk_threshold, 0.0, 1.0)
         for name in ("rp_penalty", "lr_multiplier", "rspo_multiplier", "rcpo_multiplier", "sqrl_multiplier"):
             _check_positive(name, getattr(self, name), allow_zero=True)
+        if self.dual_rule == "log_adam":  # log ν of 0 is −∞: the rule cannot start there
+            for name in ("lr_multiplier", "rcpo_multiplier", "sqrl_multiplier"):
+                _check_positive(name, getattr(self, name))
 
 
 @dataclasses.dataclass(frozen=True)

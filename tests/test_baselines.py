@@ -24,7 +24,7 @@ from tasrl_jax.baselines import (
     run_baseline,
 )
 from tasrl_jax.config import BASELINE_ALGORITHMS, ConfigError, config_to_dict, load_config
-from tasrl_jax.driver import compiled, eval_keys, seed_keys
+from tasrl_jax.driver import compiled, config_differences, eval_keys, seed_keys
 from tasrl_jax.progress import read_metrics
 from tasrl_jax.runs import load_baseline
 from tasrl_jax.sac import NonFiniteError
@@ -86,6 +86,7 @@ def test_recovery_rl_script_values_are_the_config_defaults_per_env():
         assert (b.risk_discount, b.risk_threshold, b.rp_penalty, b.lr_multiplier, b.rspo_multiplier,
                 b.rcpo_multiplier, b.sqrl_multiplier) == values, env
         assert b.risk_hidden_sizes == (256, 256)
+        assert (b.dual_rule, b.log_multiplier_lr) == ("log_adam", 3e-5), env  # recovery_rl/sac.py: Adam at 0.1 x lr
     with pytest.raises(ConfigError, match="baselines.risk_threshold"):
         load_config("nav1", ["baselines.risk_threshold=1.5"])
     with pytest.raises(ConfigError, match="baselines.sqrl_samples"):
@@ -125,7 +126,7 @@ def test_dual_ascent_rises_above_the_threshold_falls_below_and_stays_non_negativ
 
 @pytest.mark.parametrize("algo", ["lr", "rcpo", "sqrl"])
 def test_the_trainers_multiplier_rises_when_q_risk_exceeds_epsilon_and_falls_otherwise(algo):
-    trainer = probe_trainer(algo, "baselines.multiplier_lr=10.0")
+    trainer = probe_trainer(algo, "baselines.dual_rule=ascent", "baselines.multiplier_lr=10.0")
     state = trainer.init_training_state(jax.random.PRNGKey(1))
     start = float(state.multiplier)
     assert start == {"lr": 5000.0, "rcpo": 1000.0, "sqrl": 5000.0}[algo]
@@ -138,6 +139,47 @@ def test_the_trainers_multiplier_rises_when_q_risk_exceeds_epsilon_and_falls_oth
         assert float(metrics["multiplier"]) == float(new.multiplier)
     # One step of 10 · (Q_risk − 0.3): about +7 and −3 (Q_risk moved a little by its own update).
     assert 6.0 < moved[8.0] < 7.01 and -3.01 < moved[-8.0] < -2.0, moved
+
+
+def test_log_adam_dual_moves_log_nu_by_the_step_towards_the_threshold():
+    optimizer = losses.optax.adam(0.01)
+    for risk, factor in ((0.9, np.e), (0.1, 1 / np.e)):  # 100 steps of Adam's unit step: log ν moves by ±1
+        multiplier, state = jnp.float32(1000.0), optimizer.init(jnp.log(jnp.float32(1000.0)))
+        for _ in range(100):
+            multiplier, state = losses.log_adam_dual(multiplier, state, jnp.float32(risk), 0.3, optimizer)
+        np.testing.assert_allclose(float(multiplier), 1000.0 * factor, rtol=1e-3)
+
+
+@pytest.mark.parametrize("algo", ["lr", "rcpo", "sqrl"])
+def test_recovery_rls_dual_rule_steps_the_trainers_log_multiplier(algo):
+    trainer = probe_trainer(algo, "baselines.dual_rule=log_adam", "baselines.log_multiplier_lr=0.1")
+    state = trainer.init_training_state(jax.random.PRNGKey(1))
+    start = float(state.multiplier)
+    for logit, factor in ((8.0, np.exp(0.1)), (-8.0, np.exp(-0.1))):  # Q_risk ≈ 1 > ε, then ≈ 0 < ε
+        risky = state.replace(risk_params=constant_risk(state.risk_params, logit),
+                              target_risk_params=constant_risk(state.risk_params, logit))
+        new, metrics = trainer.after_update(risky, risky, nav_batch(), jax.random.PRNGKey(2))
+        np.testing.assert_allclose(float(new.multiplier), start * factor, rtol=1e-4)
+        assert float(metrics["multiplier"]) == float(new.multiplier)
+    ascent = probe_trainer(algo, "baselines.dual_rule=ascent").init_training_state(jax.random.PRNGKey(1))
+    assert ascent.multiplier_opt_state is None  # the ascent rule's checkpoints keep their layout
+
+
+def test_a_key_that_a_saved_config_lacks_reads_as_the_codes_default():
+    config = load_config("nav1", ["baselines.dual_rule=ascent"])
+    saved = {"config": config_to_dict(config)}
+    del saved["config"]["baselines"]["dual_rule"]  # a run saved before the key existed
+    assert config_differences(saved, config, ("baselines",)) == []
+    changed = load_config("nav1")  # the env configs' Recovery RL rule
+    assert config_differences(saved, changed, ("baselines",)) == ["baselines.dual_rule: 'ascent' -> 'log_adam'"]
+
+
+def test_dual_rule_is_checked_and_log_adam_needs_positive_multipliers():
+    with pytest.raises(ConfigError, match="baselines.dual_rule.*'ascent', 'log_adam', got 'adam'"):
+        load_config("nav1", ["baselines.dual_rule=adam"])
+    with pytest.raises(ConfigError, match="baselines.rcpo_multiplier"):
+        load_config("nav1", ["baselines.dual_rule=log_adam", "baselines.rcpo_multiplier=0"])
+    load_config("nav1", ["baselines.dual_rule=ascent", "baselines.rcpo_multiplier=0"])  # ascent may start at 0
 
 
 def test_rspo_schedule_decays_linearly_to_zero():

@@ -13,6 +13,9 @@ terminated (B,).
     dual_ascent(multiplier, mean_risk, threshold, step)
         ν ← max(0, ν + step · (E[Q_risk(s, a ~ π)] − ε_risk)): rises when the policy is riskier than
         ε_risk, falls otherwise (LR, RCPO, SQRL).
+    log_adam_dual(multiplier, opt_state, mean_risk, threshold, optimizer)
+        Recovery RL's rule: one step of `optimizer` (Adam) on log ν for the loss log ν · (ε_risk − E[Q_risk]);
+        ν rises when the risk exceeds ε_risk, by about a factor exp(lr) per step.
     rspo_multiplier(initial, step, total_steps)
         λ_t = λ_0 · max(0, 1 − t / T): RSPO's multiplier decays linearly to 0 over training.
 """
@@ -23,6 +26,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import optax
 
 from tasrl_jax.baselines.networks import BaselineNetworks
 
@@ -48,6 +52,13 @@ def recovery_loss(recovery_params: Any, risk_params: Any, networks: BaselineNetw
 
 def dual_ascent(multiplier: jax.Array, mean_risk: jax.Array, threshold: float, step: float) -> jax.Array:
     return jnp.maximum(0.0, multiplier + step * (mean_risk - threshold))
+
+
+def log_adam_dual(multiplier: jax.Array, opt_state: Any, mean_risk: jax.Array, threshold: float,
+                  optimizer: optax.GradientTransformation) -> tuple[jax.Array, Any]:
+    log_multiplier = jnp.log(multiplier)
+    updates, opt_state = optimizer.update(threshold - mean_risk, opt_state, log_multiplier)
+    return jnp.exp(optax.apply_updates(log_multiplier, updates)), opt_state
 
 
 def rspo_multiplier(initial: float, step: jax.Array, total_steps: int) -> jax.Array:

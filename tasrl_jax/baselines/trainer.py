@@ -74,6 +74,7 @@ class BaselineTrainingState(TrainingState):
     multiplier: jax.Array
     offline_stats: Any = None
     demonstrations: Any = None  # the offline phase's (envs_mjx.Transition, rows = offline.num_transitions)
+    multiplier_opt_state: Any = None  # Adam on log ν (dual_rule "log_adam" of LR, RCPO, SQRL)
 
 
 @struct.dataclass
@@ -151,6 +152,14 @@ class BaselineTrainer(SACTrainer):
     def recovery_optimizer(self):
         return optax.adam(self.baselines.recovery_lr)
 
+    @property
+    def log_adam_dual(self) -> bool:
+        return self.algo in DUAL_ASCENT and self.baselines.dual_rule == "log_adam"
+
+    @property
+    def dual_optimizer(self):
+        return optax.adam(self.baselines.log_multiplier_lr)
+
     # --- state ----------------------------------------------------------------------------------
     def init_training_state(self, key: jax.Array) -> BaselineTrainingState:
         # The SAC part from `key` as plain SAC would (same initial π and critics per seed); the
@@ -165,6 +174,8 @@ class BaselineTrainer(SACTrainer):
             recovery_params=recovery_params,
             recovery_opt_state=self.recovery_optimizer.init(recovery_params),
             multiplier=jnp.float32(initial_multiplier(self.algo, self.baselines)),
+            multiplier_opt_state=self.dual_optimizer.init(jnp.log(jnp.float32(initial_multiplier(
+                self.algo, self.baselines)))) if self.log_adam_dual else None,
             offline_stats=_no_offline_stats() if self.offline else None,
             demonstrations=jax.tree.map(lambda x: jnp.zeros((self.baselines.offline.num_transitions,) + x.shape,
                                                             x.dtype), self.dummy_transition())
@@ -258,7 +269,14 @@ class BaselineTrainer(SACTrainer):
         if self.algo == "rrl_mf":
             state, metrics["recovery_loss"] = self._recovery_step(state, risk_data.obs)
 
-        if self.algo in DUAL_ASCENT:
+        if self.log_adam_dual:  # Recovery RL's: RCPO's λ reads Q_risk of the replayed actions, ν of π's
+            action = data.action if self.algo == "rcpo" else self.networks.sample(
+                state.policy_params, data.obs, policy_key)[0]
+            mean_risk = jnp.mean(self.baseline_networks.risk(state.risk_params, data.obs, action))
+            multiplier, opt_state = losses.log_adam_dual(state.multiplier, state.multiplier_opt_state, mean_risk,
+                                                         self.baselines.risk_threshold, self.dual_optimizer)
+            state = state.replace(multiplier=multiplier, multiplier_opt_state=opt_state)
+        elif self.algo in DUAL_ASCENT:
             action = self.networks.sample(state.policy_params, data.obs, policy_key)[0]
             policy_risk = jnp.mean(self.baseline_networks.risk(state.risk_params, data.obs, action))
             state = state.replace(
