@@ -134,10 +134,22 @@ def render(envs, seeds: int, runs: Path, out: Path, log=print) -> list[Path]:
     return written + [out / "README.md"]
 
 
+def first_table(markdown: str) -> list[str]:
+    """The rows of the first Markdown table in `markdown`."""
+    rows = []
+    for line in markdown.split("\n"):
+        if line.startswith("|"):
+            rows.append(line)
+        elif rows:
+            break
+    return rows
+
+
 def update_docs(doc: Path, out: Path) -> list[str]:
     """Replace each marked section of `doc` with the table it names: the lines between
-    `<!-- results/paper/<env>/<sweep>.md -->` and `<!-- end -->` become that file's tables (its title
-    line dropped). Returns the sections replaced."""
+    `<!-- results/paper/<env>/<sweep>.md -->` and `<!-- end -->` become that file's first table (the
+    violations, what Tables 6-8 count; the success, return and shield tables stay in the file, whose
+    headings would break the page's). Returns the sections replaced."""
     if not doc.exists():
         return []
     lines, replaced, result = doc.read_text().split("\n"), [], []
@@ -150,8 +162,7 @@ def update_docs(doc: Path, out: Path) -> list[str]:
             source = out / marker[len("<!-- results/paper/"):-len(" -->")]
             end = next((j for j in range(i + 1, len(lines)) if lines[j].strip() == "<!-- end -->"), None)
             if source.exists() and end is not None:
-                table = source.read_text().rstrip("\n").split("\n")
-                result += [row for row in table if not row.startswith("# ")] + [lines[end]]
+                result += first_table(source.read_text()) + [lines[end]]
                 replaced.append(str(source))
                 i = end
         i += 1

@@ -48,6 +48,8 @@ PAPER_TABLES = {
         "rrl_mf": [0, 0, 0, 0, 0, 0, 1, 0, 0, 0], "sqrl": [15, 16, 12, 11, 5, 15, 42, 69, 79, 80],
     },
 }
+# The tables' row order: the paper's (TAS-RL, SAC, then the baselines as its App. E lists them); others after.
+ROW_ORDER = ("tasrl", "sac", "rp", "lr", "rspo", "rcpo", "sqrl", "rrl_mf")
 CSV_FIELDS = ("env", "algo", "place", "perturbation", "rate", "factor", "threshold", "episodes", "violations",
               "success", "return", "return_std", "cost", "cost_std", "shield_rate", "length", "seed", "train_seed",
               "adversary_seed")
@@ -83,6 +85,11 @@ def _fmt(value, metric):
     return f"{value:.2f}"
 
 
+def in_row_order(algos) -> list[str]:
+    """`algos` in ROW_ORDER, any others after in name order (a saved result's keys come back sorted)."""
+    return sorted(algos, key=lambda algo: (ROW_ORDER.index(algo) if algo in ROW_ORDER else len(ROW_ORDER), algo))
+
+
 def _select(rows, **match):
     return [r for r in rows if all(r[k] == v for k, v in match.items())]
 
@@ -100,7 +107,7 @@ def _grid_table(result, rows, metric, with_paper: bool) -> list[str]:
     modes, rates = result["modes"], result["rates"]
     head = "| algorithm | " + " | ".join(f"{m} {r:.0%}" for m in modes for r in rates) + " |"
     lines = [head, "|---|" + "---|" * (len(modes) * len(rates))]
-    for algo in result["algos"]:
+    for algo in in_row_order(result["algos"]):
         cells = [_fmt(_cell(rows, metric, algo=algo, perturbation=m, rate=r), metric) for m in modes for r in rates]
         lines.append(f"| {algo} | " + " | ".join(cells) + " |")
         paper = [paper_violations(result["env"], algo, m, r) for m in modes for r in rates]
@@ -114,7 +121,7 @@ def markdown(result: dict) -> str:
     lines = [f"# {env}: {sweep} sweep", "",
              f"{result['episodes']} episodes per cell, seed {result['seed']}, runs from `{result['runs']}`; "
              "violations = episodes with C = 1. Rows marked (paper) are the paper's Tables 6–8.", ""]
-    seeds = {algo: info.get("train_seeds", []) for algo, info in result["algos"].items()}
+    seeds = {algo: result["algos"][algo].get("train_seeds", []) for algo in in_row_order(result["algos"])}
     if any(len(s) > 1 for s in seeds.values()):
         lines += ["Cells with several values give one per training seed: " + "; ".join(
             f"{algo} seeds {' / '.join(str(x) for x in s)}" for algo, s in seeds.items()) + ".", ""]
@@ -178,7 +185,7 @@ def _plot(result: dict):
         for j, m in enumerate(modes):
             for k, metric in enumerate(("violations", "return")):
                 ax = axes[i, 2 * j + k]
-                for algo in result["algos"]:
+                for algo in in_row_order(result["algos"]):
                     sub = _select(rows, place=place, factor=factor, perturbation=m, algo=algo)
                     rates = sorted({x["rate"] for x in sub})  # mean over training seeds
                     means = [np.mean([x[metric] for x in sub if x["rate"] == r]) for r in rates]

@@ -50,6 +50,8 @@ def test_reproduce_runs_the_sweeps_and_renders_the_tables_and_the_docs_section(t
     assert (out / "nav1" / "figures" / "nav1_safety_training_curves.png").exists()
     text = doc.read_text()
     assert "old table" not in text and "| tasrl (paper) |" in text and text.endswith("<!-- end -->\ntail\n")
+    section = text.split("<!-- results/paper/nav1/perturbation.md -->\n")[1].split("<!-- end -->")[0]
+    assert section.startswith("| algorithm |") and "#" not in section and "1.00" not in section  # violations only
     # --only tables renders again from the saved sweeps without running any step
     sweeps = reproduce.sweep_file(runs, "nav1", "perturbation")
     stamp = sweeps.stat().st_mtime_ns
