@@ -168,7 +168,7 @@ def test_the_offline_phase_runs_on_a_fresh_run_only(tmp_path):
     from tasrl_jax import checkpoint as ckpt
 
     config = load_config("nav1", [
-        "num_envs=8", "task.hidden_sizes=[16, 16]", "task.batch_size=16", "task.num_iterations=8",
+        "num_envs=8", "task.candidates=1", "task.hidden_sizes=[16, 16]", "task.batch_size=16", "task.num_iterations=8",
         "task.log_every=4", "task.checkpoint_every=4", "task.eval_every=0", "task.warmup_iterations=2",
         "task.buffer_capacity=500", "task.eval_episodes=2", "baselines.risk_hidden_sizes=[16, 16]",
         "baselines.recovery_hidden_sizes=[16, 16]", "baselines.offline.num_transitions=300",
