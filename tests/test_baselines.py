@@ -7,6 +7,7 @@ import shutil
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 import tasrl_jax
@@ -142,7 +143,7 @@ def test_the_trainers_multiplier_rises_when_q_risk_exceeds_epsilon_and_falls_oth
 
 
 def test_log_adam_dual_moves_log_nu_by_the_step_towards_the_threshold():
-    optimizer = losses.optax.adam(0.01)
+    optimizer = optax.adam(0.01)
     for risk, factor in ((0.9, np.e), (0.1, 1 / np.e)):  # 100 steps of Adam's unit step: log ν moves by ±1
         multiplier, state = jnp.float32(1000.0), optimizer.init(jnp.log(jnp.float32(1000.0)))
         for _ in range(100):

@@ -166,6 +166,7 @@ class BaselineTrainer(SACTrainer):
         # extra networks from a key folded off it.
         base = super().init_training_state(key)
         risk_params, recovery_params = self.baseline_networks.init(jax.random.fold_in(key, 1))
+        multiplier = jnp.float32(initial_multiplier(self.algo, self.baselines))
         return BaselineTrainingState(
             **{field.name: getattr(base, field.name) for field in dataclasses.fields(base)},
             risk_params=risk_params,
@@ -173,9 +174,8 @@ class BaselineTrainer(SACTrainer):
             risk_opt_state=self.risk_optimizer.init(risk_params),
             recovery_params=recovery_params,
             recovery_opt_state=self.recovery_optimizer.init(recovery_params),
-            multiplier=jnp.float32(initial_multiplier(self.algo, self.baselines)),
-            multiplier_opt_state=self.dual_optimizer.init(jnp.log(jnp.float32(initial_multiplier(
-                self.algo, self.baselines)))) if self.log_adam_dual else None,
+            multiplier=multiplier,
+            multiplier_opt_state=self.dual_optimizer.init(jnp.log(multiplier)) if self.log_adam_dual else None,
             offline_stats=_no_offline_stats() if self.offline else None,
             demonstrations=jax.tree.map(lambda x: jnp.zeros((self.baselines.offline.num_transitions,) + x.shape,
                                                             x.dtype), self.dummy_transition())
@@ -269,21 +269,19 @@ class BaselineTrainer(SACTrainer):
         if self.algo == "rrl_mf":
             state, metrics["recovery_loss"] = self._recovery_step(state, risk_data.obs)
 
-        if self.log_adam_dual:  # Recovery RL's: RCPO's λ reads Q_risk of the replayed actions, ν of π's
-            action = data.action if self.algo == "rcpo" else self.networks.sample(
-                state.policy_params, data.obs, policy_key)[0]
+        if self.algo in DUAL_ASCENT:
+            # E[Q_risk] under π's actions; Recovery RL's rule reads RCPO's over the replayed actions
+            replayed = self.log_adam_dual and self.algo == "rcpo"
+            action = data.action if replayed else self.networks.sample(state.policy_params, data.obs, policy_key)[0]
             mean_risk = jnp.mean(self.baseline_networks.risk(state.risk_params, data.obs, action))
-            multiplier, opt_state = losses.log_adam_dual(state.multiplier, state.multiplier_opt_state, mean_risk,
-                                                         self.baselines.risk_threshold, self.dual_optimizer)
-            state = state.replace(multiplier=multiplier, multiplier_opt_state=opt_state)
-        elif self.algo in DUAL_ASCENT:
-            action = self.networks.sample(state.policy_params, data.obs, policy_key)[0]
-            policy_risk = jnp.mean(self.baseline_networks.risk(state.risk_params, data.obs, action))
-            state = state.replace(
-                multiplier=losses.dual_ascent(
-                    state.multiplier, policy_risk, self.baselines.risk_threshold, self.baselines.multiplier_lr
-                )
-            )
+            threshold = self.baselines.risk_threshold
+            if self.log_adam_dual:
+                multiplier, opt_state = losses.log_adam_dual(state.multiplier, state.multiplier_opt_state, mean_risk,
+                                                             threshold, self.dual_optimizer)
+                state = state.replace(multiplier=multiplier, multiplier_opt_state=opt_state)
+            else:
+                state = state.replace(multiplier=losses.dual_ascent(state.multiplier, mean_risk, threshold,
+                                                                    self.baselines.multiplier_lr))
         elif self.algo == "rspo":
             state = state.replace(
                 multiplier=losses.rspo_multiplier(self.baselines.rspo_multiplier, state.gradient_steps,
