@@ -359,6 +359,7 @@ class StageLoop:
         raise NotImplementedError
 
     keeps_best = False  # a stage that keeps its best evaluated model sets this and defines `rank`
+    candidates = 1  # policies trained per seed (a SAC stage's SACConfig.candidates)
 
     def rank(self, evaluation: dict) -> tuple:
         """Lower is better (of one evaluation)."""
@@ -427,7 +428,8 @@ class StageLoop:
             runner, best, best_evaluation = self.fresh(), None, None
         ckpt.save_config(run_dir, self.record)
         iteration = self.iteration(runner)
-        writer = MetricsWriter(run_dir, resume_from=iteration if resume else None)
+        writer = MetricsWriter(run_dir, resume_from=iteration if resume else None, first_seed=self.config.seed,
+                               candidates=self.candidates)
         total = self.cadence.num_iterations
         target = total if stop_after is None else min(total, stop_after)
         if iteration == 0:

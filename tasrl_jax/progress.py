@@ -9,8 +9,10 @@ must have the same keys (use NaN for a value not measured this time). When a run
 checkpoint at iteration k, rows after k (written after that checkpoint by the interrupted run) are
 dropped, so the files describe exactly the run that the checkpoints hold.
 
-The same rows also go to TensorBoard event files, in run_dir/tensorboard/seed_<S>/ (one folder per
-training seed, so the tags are the CSV's column names): `tensorboard --logdir runs/` shows every stage.
+A row's `seed` is its training seed (`train.py --seed S --seeds N` trains S … S + N − 1) and, where a
+seed trains several candidates, `candidate` says which (`lane_columns`). The same rows also go to
+TensorBoard event files, in run_dir/tensorboard/seed_<S>/ or seed_<S>_candidate_<C>/ (one folder per
+trained policy, so the tags are the CSV's column names): `tensorboard --logdir runs/` shows every stage.
 Each numeric column is a scalar tag against the step column; NaN (not measured) is left out.
 """
 
@@ -41,12 +43,13 @@ class MetricsWriter:
     """Appends metric rows to run_dir/metrics.csv and run_dir/metrics.jsonl (process 0 only, when
     several processes train together; the others' writers do nothing)."""
 
-    def __init__(self, run_dir: str | Path, resume_from: int | None = None, step_key: str = "iteration"):
+    def __init__(self, run_dir: str | Path, resume_from: int | None = None, step_key: str = "iteration",
+                 first_seed: int = 0, candidates: int = 1):
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.csv_path = self.run_dir / CSV_FILE
         self.jsonl_path = self.run_dir / JSONL_FILE
-        self.step_key = step_key
+        self.step_key, self.first_seed, self.candidates = step_key, first_seed, candidates
         self.columns: list[str] | None = None
         self.active = is_primary()
         self.tensorboard_dir = self.run_dir / TENSORBOARD_DIR
@@ -80,7 +83,7 @@ class MetricsWriter:
             if path.exists():
                 path.unlink()
         if kept:
-            self.write(kept)
+            self.write(_named_by_training_seed(kept, self.first_seed, self.candidates))
 
     def write(self, rows: Iterable[Mapping[str, Any]]) -> None:
         rows = [dict(row) for row in rows]
@@ -124,18 +127,18 @@ class MetricsWriter:
 
         Written synchronously (no background thread), so the events are on disk when write() returns."""
         for row in rows:
-            seed = row.get("seed")
-            if seed not in self._event_writers:
-                folder = self.tensorboard_dir / (f"seed_{seed}" if seed is not None else "all")
+            lane = lane_name(row).replace(" ", "_") if "seed" in row else "all"
+            if lane not in self._event_writers:
+                folder = self.tensorboard_dir / lane
                 folder.mkdir(parents=True, exist_ok=True)
-                self._event_writers[seed] = EventsWriter(str(folder / "events"))
+                self._event_writers[lane] = EventsWriter(str(folder / "events"))
             summaries = [scalar(tag, float(value)) for tag, value in row.items()
-                         if tag not in (self.step_key, "seed") and not isinstance(value, (str, bool))
+                         if tag not in (self.step_key, "seed", "candidate") and not isinstance(value, (str, bool))
                          and value is not None and math.isfinite(value)]
             event = Event(wall_time=time.time(), step=int(row[self.step_key]))
             for summary in summaries:
                 event.summary.value.extend(summary.value)
-            self._event_writers[seed].write_event(event)
+            self._event_writers[lane].write_event(event)
         for writer in self._event_writers.values():
             writer.flush()
 
@@ -174,6 +177,42 @@ def _format(value: Any, fmt: str | None) -> str:
     if fmt:
         return format(value, fmt)
     return str(value)
+
+
+def lane_columns(lane: int, first_seed: int, candidates: int = 1) -> dict:
+    """The metrics columns naming row `lane` of a stage's vmapped stack: the training seed (`--seed` +
+    lane // candidates, as `train.py --seed S --seeds N` numbers them) and, where a seed trains several
+    candidates (SACConfig.candidates), which one."""
+    columns = {"seed": first_seed + lane // candidates}
+    if candidates > 1:
+        columns["candidate"] = lane % candidates
+    return columns
+
+
+def _named_by_training_seed(rows: list[dict], first_seed: int, candidates: int) -> list[dict]:
+    """Rows of a run written before rows named their training seed: their `seed` was the stack row
+    (0 … seeds · candidates − 1), which lane_columns turns into seed and candidate. Rows already named
+    so (every seed ≥ first_seed, and a candidate where there are several) come back as they are."""
+    named = all(row.get("seed", first_seed) >= first_seed for row in rows) and (
+        candidates == 1 or all("candidate" in row for row in rows))
+    if named:
+        return rows
+    renamed = []
+    for row in rows:  # in the row's own column order, the lane's columns where `seed` was
+        new = {}
+        for key, value in row.items():
+            if key == "seed":
+                new.update(lane_columns(int(value), first_seed, candidates))
+            elif key != "candidate":
+                new[key] = value
+        renamed.append(new)
+    return renamed
+
+
+def lane_name(row: Mapping[str, Any]) -> str:
+    """"seed S" or "seed S candidate C", for legends and TensorBoard folders."""
+    name = f"seed {row.get('seed', 0)}"
+    return name + (f" candidate {row['candidate']}" if row.get("candidate") is not None else "")
 
 
 def seed_mean(rows: Iterable[Mapping[str, Any]], key: str) -> float:
@@ -238,14 +277,16 @@ def plot_metrics(
     fig, axes = plt.subplots(1, len(columns), figsize=(3.6 * len(columns), 3.0), squeeze=False)
     for axis, column in zip(axes[0], columns):
         for run_dir, rows in runs:
-            for seed in sorted({row.get("seed", 0) for row in rows}):
-                points = [(row[x], row[column]) for row in rows
-                          if row.get("seed", 0) == seed and math.isfinite(row[column])]
+            lanes = sorted({(row.get("seed", 0), row.get("candidate", -1)) for row in rows})
+            for seed, candidate in lanes:
+                lane = [row for row in rows if (row.get("seed", 0), row.get("candidate", -1)) == (seed, candidate)]
+                points = [(row[x], row[column]) for row in lane if math.isfinite(row[column])]
                 if not points:
                     continue
                 xs, ys = zip(*points)
                 style = "o-" if column.startswith("eval_") else "-"
-                axis.plot(xs, ys, style, markersize=3, label=f"{run_dir.parent.name}/{run_dir.name} seed {seed}")
+                axis.plot(xs, ys, style, markersize=3,
+                          label=f"{run_dir.parent.name}/{run_dir.name} {lane_name(lane[0])}")
         axis.set_title(column.replace("_", " "))
         axis.set_xlabel(x.replace("_", " "))
         axis.xaxis.set_major_formatter(FuncFormatter(_short_number))

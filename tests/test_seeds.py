@@ -89,6 +89,15 @@ def test_the_pipeline_with_two_seeds_writes_each_seeds_threshold_shield_and_summ
         read_threshold(two_seed_run, s)["histogram_threshold"] for s in (0, 1)]
     with pytest.raises(IndexError, match="2 safety policies"):
         load_safety(layout.safety, 2)
+    # every stage's metrics name the training seeds, 2 and 3, not the stack rows (nav1's adversary
+    # trains 3 candidates per seed: rows 0-5 are seeds 2, 2, 2, 3, 3, 3, candidates 0-2)
+    from tasrl_jax.progress import read_metrics
+    for stage, candidates in (("task", [None]), ("adversary", [0, 1, 2]), ("safety", [None])):
+        rows = read_metrics(layout.stage(stage))
+        lanes = sorted({(row["seed"], row.get("candidate")) for row in rows}, key=str)
+        assert lanes == sorted({(seed, c) for seed in (2, 3) for c in candidates}, key=str), stage
+        expected = {f"seed_{seed}" + ("" if c is None else f"_candidate_{c}") for seed, c in lanes}
+        assert {p.name for p in (layout.stage(stage) / "tensorboard").iterdir()} == expected, stage
 
 
 def test_eval_all_seeds_rows_cover_both_tasrl_seeds(two_seed_run, tmp_path):

@@ -25,7 +25,7 @@ from tasrl_jax.config_io import config_to_dict
 from tasrl_jax.driver import EVAL_FILE, Cadence, StageLoop, eval_keys, first_seed, fmt_list, seed_keys
 from tasrl_jax.onpolicy.config import ONPOLICY_ALGORITHMS
 from tasrl_jax.onpolicy.trainer import EPISODE_KEYS, OnPolicyTrainer, make_onpolicy_trainer
-from tasrl_jax.progress import progress_line, seed_mean
+from tasrl_jax.progress import lane_columns, progress_line, seed_mean
 
 LEARNER = "onpolicy"
 LOSS_KEYS = ("value_loss", "kl", "episode_cost_estimate")
@@ -86,7 +86,8 @@ class OnPolicyStage(StageLoop):
             episodes = float(np.sum(metrics["episodes"][seed]))
             # ratio is used within this seed's iteration only.
             ratio = lambda key: float(np.sum(metrics[key][seed])) / episodes if episodes else math.nan  # noqa: B023
-            row = {"iteration": iteration, "seed": seed, "env_steps": env_steps, "episodes": int(episodes),
+            row = {"iteration": iteration, **lane_columns(seed, self.config.seed), "env_steps": env_steps,
+                   "episodes": int(episodes),
                    "return": ratio("return_sum"), "cost": ratio("cost_sum"), "success_rate": ratio("successes"),
                    "violation_rate": ratio("violations")}
             for name, values in metrics.items():

@@ -35,7 +35,7 @@ from tasrl_jax.driver import (
     fmt_list,
     seed_keys,
 )
-from tasrl_jax.progress import progress_line, seed_mean
+from tasrl_jax.progress import lane_columns, progress_line, seed_mean
 from tasrl_jax.sac.state import LOSS_KEYS
 from tasrl_jax.sac.trainer import SAC_STAGES, SACTrainer, make_trainer
 
@@ -105,7 +105,7 @@ class SACStage(StageLoop):
     def rows(self, metrics, iteration, runner, seconds, n, evaluation):
         steps_per_second = self.trained * self.config.num_envs * n / seconds
         return _metric_rows(metrics, iteration, first_seed(runner.env_steps), steps_per_second, evaluation,
-                            self.trained, self.loss_keys)
+                            self.trained, self.loss_keys, self.config.seed, self.candidates)
 
     def progress(self, rows, iteration, evaluation):
         return _progress(self.label, rows, iteration, self.cadence.num_iterations, evaluation)
@@ -201,8 +201,10 @@ def select_seed(evaluation: dict, objective: str) -> int:
 
 
 def _metric_rows(
-    metrics, iteration, env_steps, steps_per_second, evaluation, num_seeds, loss_keys=LOSS_KEYS
+    metrics, iteration, env_steps, steps_per_second, evaluation, num_seeds, loss_keys=LOSS_KEYS,
+    first_seed: int = 0, candidates: int = 1,
 ) -> list[dict]:
+    """One row per trained policy (stack row `seed`), named by its training seed and candidate."""
     rows = []
     for seed in range(num_seeds):
         episodes = float(np.sum(metrics["episodes"][seed]))
@@ -210,7 +212,7 @@ def _metric_rows(
         ratio = lambda key: float(np.sum(metrics[key][seed])) / episodes if episodes else math.nan  # noqa: B023
         row = {
             "iteration": iteration,
-            "seed": seed,
+            **lane_columns(seed, first_seed, candidates),
             "env_steps": env_steps,
             "episodes": int(episodes),
             "return": ratio("return_sum"),

@@ -28,7 +28,7 @@ from tasrl_jax.driver import (
     seed_roots,
     stack_seeds,
 )
-from tasrl_jax.progress import progress_line
+from tasrl_jax.progress import lane_columns, progress_line
 from tasrl_jax.tasrl.trainer import LEARNER, LOSS_KEYS, FrozenAgents, SafetyTrainer, make_safety_trainer
 
 
@@ -155,7 +155,8 @@ class SafetyStage(StageLoop):
         forks_per_second = self.trainer.forks_per_iteration * self.config.num_seeds * n / seconds
         rows = []
         for seed in range(self.config.num_seeds):
-            row = {"iteration": iteration, "seed": seed, **{k: float(np.mean(v[seed])) for k, v in metrics.items()},
+            row = {"iteration": iteration, **lane_columns(seed, self.config.seed),
+                   **{k: float(np.mean(v[seed])) for k, v in metrics.items()},
                    "safety_steps_per_second": steps_per_second, "forks_per_second": forks_per_second}
             row.update({f"eval_{k}": evaluation[seed][k] if evaluation else math.nan for k in (
                 "safety_ratio", "shielded_violations_aaa0", "shielded_violations_aaa100", "shielded_success_aaa0",
