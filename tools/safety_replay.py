@@ -1,0 +1,118 @@
+#!/usr/bin/env python
+"""Replay a run's safety stage one iteration at a time and show where π_safe heads from the start states.
+
+The stage's own program, keys, agents and T_shield (its first iterations equal the stage's to the digit;
+`--set safety.KEY=VALUE` replays a variant on the same task, adversary and threshold). After each
+iteration, per seed: the evaluation the stage would log (π_safe alone's safety ratio, the shielded
+violations at AAA 0 / 100 %), π_safe's mean action averaged over 64 start states, and the direction of the
+least risky unit action there by Q_est (what π_safe follows) and by Q_adv (what Q_est's target holds for
+the action taken): if the two disagree, π_safe is following a slope its target does not have. For envs
+with 2-D actions (nav1, nav2, the maze, the cars).
+
+    python tools/safety_replay.py runs/paper/nav2 --iterations 20             # one JSON line per iteration
+    python tools/safety_replay.py runs/paper/nav2 --iterations 40 --set safety.critic_uniform_actions=0.5
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import yaml
+
+from tasrl_jax.driver import seed_roots, stack_seeds
+from tasrl_jax.runs import RunLayout, load_policy, load_run_config
+from tasrl_jax.tasrl.train import _programs
+from tasrl_jax.tasrl.trainer import FrozenAgents, make_safety_trainer
+
+DIRECTIONS = 16  # unit actions on a ring, every 22.5 degrees
+
+
+def with_safety_overrides(config, overrides: list[str]):
+    """The saved config with `safety.KEY=VALUE` changes (YAML values)."""
+    changes = {}
+    for item in overrides:
+        key, _, value = item.partition("=")
+        if not key.startswith("safety.") or not value:
+            raise SystemExit(f"--set takes safety.KEY=VALUE, got {item!r}")
+        changes[key.split(".", 1)[1]] = yaml.safe_load(value)
+    try:
+        return dataclasses.replace(config, safety=dataclasses.replace(config.safety, **changes))
+    except TypeError as error:
+        known = ", ".join(f.name for f in dataclasses.fields(config.safety))
+        raise SystemExit(f"--set: {error}; the safety keys are {known}") from error
+
+
+def replay(run_dir: Path, iterations: int, overrides: list[str], log=print) -> list[dict]:
+    layout = RunLayout(run_dir)
+    _, config = load_run_config(layout.safety)
+    config = with_safety_overrides(config, overrides)
+    seeds = config.num_seeds
+    thresholds = [s["eval_threshold"] for s in json.loads((layout.safety / "eval.json").read_text())["seeds"]]
+    tasks = [load_policy(layout.task, env=config.env, seed=i) for i in range(seeds)]
+    adversaries = [load_policy(layout.adversary, env=config.env, seed=i) for i in range(seeds)]
+    frozen = jax.device_put(FrozenAgents(task=stack_seeds([p.params for p in tasks]),
+                                         adversary=stack_seeds([p.params for p in adversaries])))
+    trainer = make_safety_trainer(config)
+    init, run, evaluate = _programs(trainer, seeds)
+    train_keys, eval_roots = seed_roots(config)
+    runner = init(train_keys, frozen)
+    start_keys = jax.random.split(jax.random.PRNGKey(7), 64)
+    starts = jax.vmap(lambda k: trainer.env.reset(k, trainer.env_params)[0])(start_keys)
+    angles = np.linspace(0.0, 360.0, DIRECTIONS, endpoint=False)
+    ring = jnp.asarray(np.stack([np.cos(np.radians(angles)), np.sin(np.radians(angles))], -1), jnp.float32)
+
+    def ring_risk(q_values, params):  # (DIRECTIONS,): the mean over start states, the heads' max
+        values = jax.vmap(lambda a: q_values(params, starts, jnp.broadcast_to(a, (len(starts), 2))))(ring)
+        return np.asarray(values.max(-1) if values.ndim == 3 else values).mean(-1)
+
+    rows = []
+    for iteration in range(1, iterations + 1):
+        runner, _ = run(runner, 1)
+        keys = jnp.stack([jax.random.fold_in(root, iteration) for root in eval_roots])
+        evaluation = evaluate(runner.state.params.policy, runner.frozen, keys, jnp.asarray(thresholds, jnp.float32),
+                              config.safety.eval_episodes)
+        row = {"iteration": iteration, "seeds": []}
+        for s in range(seeds):
+            params = jax.tree.map(lambda x: x[s], runner.state.params)  # noqa: B023 (used at once)
+            adversary = jax.tree.map(lambda x: x[s], runner.frozen.adversary)  # noqa: B023
+            q_est = ring_risk(trainer.networks.q_values, params.critic)
+            q_adv = ring_risk(trainer.adversary_networks.q_values, adversary.critic)
+            row["seeds"].append({
+                "seed": config.seed + s,
+                "safety_ratio": round(float(evaluation["safety_ratio"][s]), 3),
+                "shielded_violations_aaa0_aaa100": [int(evaluation["shielded_violations_aaa0"][s]),
+                                                    int(evaluation["shielded_violations_aaa100"][s])],
+                "start_mean_action": [round(float(v), 2) for v in
+                                      np.asarray(trainer.networks.mode(params.policy, starts)).mean(0)],
+                "least_risky_direction_q_est_deg": float(angles[np.argmin(q_est)]),
+                "least_risky_direction_q_adv_deg": float(angles[np.argmin(q_adv)]),
+                "q_est_ring_range": [round(float(q_est.min()), 3), round(float(q_est.max()), 3)],
+                "q_adv_ring_range": [round(float(q_adv.min()), 3), round(float(q_adv.max()), 3)],
+            })
+        log(json.dumps(row))
+        rows.append(row)
+    return rows
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("run_dir", type=Path,
+                        help="a pipeline folder with task/, adversary/, safety/ (e.g. runs/paper/nav2)")
+    parser.add_argument("--iterations", type=int, default=20, help="iterations to replay (default 20)")
+    parser.add_argument("--set", action="append", default=[], metavar="safety.KEY=VALUE",
+                        help="a change to the saved safety config, for a variant")
+    args = parser.parse_args(argv)
+    if args.iterations < 1:
+        parser.error(f"--iterations must be at least 1, got {args.iterations}")
+    replay(args.run_dir, args.iterations, args.set)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
