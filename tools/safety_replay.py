@@ -67,9 +67,9 @@ def replay(run_dir: Path, iterations: int, overrides: list[str], log=print) -> l
     angles = np.linspace(0.0, 360.0, DIRECTIONS, endpoint=False)
     ring = jnp.asarray(np.stack([np.cos(np.radians(angles)), np.sin(np.radians(angles))], -1), jnp.float32)
 
-    def ring_risk(q_values, params):  # (DIRECTIONS,): the mean over start states, the heads' max
+    def ring_risk(q_values, params, heads):  # (DIRECTIONS,): the mean over start states of the heads' max / min
         values = jax.vmap(lambda a: q_values(params, starts, jnp.broadcast_to(a, (len(starts), 2))))(ring)
-        return np.asarray(values.max(-1) if values.ndim == 3 else values).mean(-1)
+        return np.asarray(heads(values, axis=-1) if values.ndim == 3 else values).mean(-1)
 
     rows = []
     for iteration in range(1, iterations + 1):
@@ -81,8 +81,8 @@ def replay(run_dir: Path, iterations: int, overrides: list[str], log=print) -> l
         for s in range(seeds):
             params = jax.tree.map(lambda x: x[s], runner.state.params)  # noqa: B023 (used at once)
             adversary = jax.tree.map(lambda x: x[s], runner.frozen.adversary)  # noqa: B023
-            q_est = ring_risk(trainer.networks.q_values, params.critic)
-            q_adv = ring_risk(trainer.adversary_networks.q_values, adversary.critic)
+            q_est = ring_risk(trainer.networks.q_values, params.critic, jnp.max)  # π_safe's loss reads the max
+            q_adv = ring_risk(trainer.adversary_networks.q_values, adversary.critic, jnp.min)  # Q_adv: the min
             row["seeds"].append({
                 "seed": config.seed + s,
                 "safety_ratio": round(float(evaluation["safety_ratio"][s]), 3),
