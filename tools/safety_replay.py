@@ -10,7 +10,8 @@ the action taken): if the two disagree, π_safe is following a slope its target 
 with 2-D actions (nav1, nav2, the maze, the cars).
 
     python tools/safety_replay.py runs/paper/nav2 --iterations 20             # one JSON line per iteration
-    python tools/safety_replay.py runs/paper/nav2 --iterations 40 --set safety.critic_uniform_actions=0.5
+    python tools/safety_replay.py runs/paper/nav2 --iterations 40 --set safety.critic_uniform_actions=0.5 > r.jsonl
+    python tools/safety_replay.py --plot r.jsonl --out curves.png --title "nav2"   # Fig. 4-style curves of it
 """
 
 from __future__ import annotations
@@ -100,14 +101,54 @@ def replay(run_dir: Path, iterations: int, overrides: list[str], log=print) -> l
     return rows
 
 
+def plot(rows: list[dict], out: Path, title: str | None = None) -> Path:
+    """π_safe alone's safety ratio and the shielded violations at AAA 0 / 100 % against the iteration,
+    one line per seed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = (("π_safe alone: safety ratio", lambda s: s["safety_ratio"]),
+              ("shielded violations, AAA 0 %", lambda s: s["shielded_violations_aaa0_aaa100"][0]),
+              ("shielded violations, AAA 100 %", lambda s: s["shielded_violations_aaa0_aaa100"][1]))
+    fig, axes = plt.subplots(1, len(panels), figsize=(11, 3.0))
+    for axis, (name, value) in zip(axes, panels):
+        for k, first in enumerate(rows[0]["seeds"]):
+            axis.plot([r["iteration"] for r in rows], [value(r["seeds"][k]) for r in rows], "o-", markersize=3,
+                      label=f"seed {first['seed']}")
+        axis.set_title(name, fontsize=9)
+        axis.set_ylim(*((-0.05, 1.05) if "ratio" in name else (-3, 103)))
+        axis.set_xlabel("iteration")
+        axis.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("run_dir", type=Path,
+    parser.add_argument("run_dir", type=Path, nargs="?",
                         help="a pipeline folder with task/, adversary/, safety/ (e.g. runs/paper/nav2)")
+    parser.add_argument("--plot", type=Path, metavar="JSONL", help="draw a replay's output instead of replaying")
+    parser.add_argument("--out", type=Path, default=Path("safety_replay.png"), help="the --plot picture")
+    parser.add_argument("--title", help="the --plot picture's title")
     parser.add_argument("--iterations", type=int, default=20, help="iterations to replay (default 20)")
     parser.add_argument("--set", action="append", default=[], metavar="safety.KEY=VALUE",
                         help="a change to the saved safety config, for a variant")
     args = parser.parse_args(argv)
+    if args.plot is not None:
+        rows = [json.loads(line) for line in args.plot.read_text().splitlines() if line.strip()]
+        if not rows:
+            parser.error(f"{args.plot} holds no replayed iteration")
+        print(plot(rows, args.out, args.title))
+        return 0
+    if args.run_dir is None:
+        parser.error("give a run folder to replay, or --plot JSONL")
     if args.iterations < 1:
         parser.error(f"--iterations must be at least 1, got {args.iterations}")
     replay(args.run_dir, args.iterations, args.set)
