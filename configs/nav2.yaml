@@ -112,6 +112,17 @@ safety:              # π_safe, Q_est, VAE: TAS-RL's Algorithm 1 (Table 3)
   vae_beta_kl: 0.0           # Algorithm 1's VAE: 0 reproduces the public code (a deterministic auto-encoder)
   critic_lr: 3.0e-4
   lookahead: 2               # m, Algorithm 1's look-ahead
+  # Changed from Algorithm 1's Q_est (regression actions a ~ π_safe only, look-ahead from the stored s',
+  # unclipped samples) to nav1's three settings. With Algorithm 1, seed 0 of a 3-seed CPU run fell from
+  # safety ratio 1.00 to 0.00-0.98 at iterations 3-17: at the start states Q_est rated +x (toward the
+  # obstacle) least risky while Q_adv, which its target holds for the action taken, rated -x, -y, and
+  # π_safe's mean followed Q_est. The uniform rows alone kept seed 0 at 1.00 to iteration 22 but not at
+  # 23, and seed 2 fell at 9 and 11, where Q_adv is nearly flat at the start. With all three, every
+  # evaluation of the same task, adversary and threshold read 1.00 alone and 0 shielded violations at
+  # AAA 0 % in 40 iterations on all three seeds (docs/safety_stability.md, "nav2: where π_safe heads").
+  lookahead_from: model
+  clip_samples: true
+  critic_uniform_actions: 0.5
   fork_every: 1              # fork at every behaviour step, as the paper
   # Changed from batch 64 and 2 updates per behaviour episode (public code): one iteration forks
   # num_envs x 100 states and writes up to ~1.3 M transitions, so 64 updates of 256 per iteration.
