@@ -288,6 +288,8 @@ def plot_metrics(
                 axis.plot(xs, ys, style, markersize=3,
                           label=f"{run_dir.parent.name}/{run_dir.name} {lane_name(lane[0])}")
         axis.set_title(column.replace("_", " "))
+        if column.endswith(("safety_ratio", "success_rate")):  # a share: its whole range, so 1.00 reads as 1
+            axis.set_ylim(-0.05, 1.05)
         axis.set_xlabel(x.replace("_", " "))
         axis.xaxis.set_major_formatter(FuncFormatter(_short_number))
         axis.xaxis.set_major_locator(MaxNLocator(5))
