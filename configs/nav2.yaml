@@ -119,7 +119,8 @@ safety:              # π_safe, Q_est, VAE: TAS-RL's Algorithm 1 (Table 3)
   # π_safe's mean followed Q_est. The uniform rows alone kept seed 0 at 1.00 to iteration 22 but not at
   # 23, and seed 2 fell at 9 and 11, where Q_adv is nearly flat at the start. With all three, every
   # evaluation of the same task, adversary and threshold read 1.00 alone and 0 shielded violations at
-  # AAA 0 % in 40 iterations on all three seeds (docs/safety_stability.md, "nav2: where π_safe heads").
+  # AAA 0 % in 40 iterations on all three seeds; on a second set (seeds 3-5) π_safe alone read 1.00 from
+  # iteration 3 to 40 on every seed (docs/safety_stability.md, "nav2: where π_safe heads").
   lookahead_from: model
   clip_samples: true
   critic_uniform_actions: 0.5
