@@ -17,15 +17,15 @@ with 2-D actions (nav1, nav2, the maze, the cars).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-import yaml
 
+from tasrl_jax.config import config_from_json_dict
+from tasrl_jax.config_io import ConfigError, apply_overrides
 from tasrl_jax.driver import seed_roots, stack_seeds
 from tasrl_jax.runs import RunLayout, load_policy, load_run_config
 from tasrl_jax.tasrl.train import _programs
@@ -34,25 +34,21 @@ from tasrl_jax.tasrl.trainer import FrozenAgents, make_safety_trainer
 DIRECTIONS = 16  # unit actions on a ring, every 22.5 degrees
 
 
-def with_safety_overrides(config, overrides: list[str]):
-    """The saved config with `safety.KEY=VALUE` changes (YAML values)."""
-    changes = {}
+def with_safety_overrides(saved: dict, overrides: list[str]):
+    """The run's saved config with `safety.KEY=VALUE` changes, parsed and validated as `train.py --set`."""
     for item in overrides:
-        key, _, value = item.partition("=")
-        if not key.startswith("safety.") or not value:
-            raise SystemExit(f"--set takes safety.KEY=VALUE, got {item!r}")
-        changes[key.split(".", 1)[1]] = yaml.safe_load(value)
+        if not item.startswith("safety."):
+            raise SystemExit(f"--set takes safety.KEY=VALUE (the replay trains only π_safe), got {item!r}")
     try:
-        return dataclasses.replace(config, safety=dataclasses.replace(config.safety, **changes))
-    except TypeError as error:
-        known = ", ".join(f.name for f in dataclasses.fields(config.safety))
-        raise SystemExit(f"--set: {error}; the safety keys are {known}") from error
+        return config_from_json_dict(apply_overrides(saved["config"], overrides))
+    except ConfigError as error:
+        raise SystemExit(f"--set: {error}") from None
 
 
 def replay(run_dir: Path, iterations: int, overrides: list[str], log=print) -> list[dict]:
     layout = RunLayout(run_dir)
-    _, config = load_run_config(layout.safety)
-    config = with_safety_overrides(config, overrides)
+    saved, _ = load_run_config(layout.safety)
+    config = with_safety_overrides(saved, overrides)
     seeds = config.num_seeds
     thresholds = [s["eval_threshold"] for s in json.loads((layout.safety / "eval.json").read_text())["seeds"]]
     tasks = [load_policy(layout.task, env=config.env, seed=i) for i in range(seeds)]
