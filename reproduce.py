@@ -100,16 +100,11 @@ def render(envs, seeds: int, runs: Path, out: Path, log=print) -> list[Path]:
     """results/paper/ from the saved sweeps and run folders (no training): the tables and figures, the
     threshold pictures of every seed, the training curves, and an index."""
     written = []
-    index = ["# The paper's MuJoCo study", "",
-             f"Seeds 0-{seeds - 1}; each table cell gives one value per training seed (s0 / s1 / ...).", ""]
     for env in envs:
         for sweep in SWEEPS:
             found = sweep_file(runs, env, sweep)
-            if not found.exists():
-                continue
-            paths = write_results(json.loads(found.read_text()), out)
-            written += paths.values()
-            index.append(f"- {env} {sweep}: [{paths['md'].name}]({env}/{paths['md'].name})")
+            if found.exists():
+                written += write_results(json.loads(found.read_text()), out).values()
         figures = out / env / "figures"
         figures.mkdir(parents=True, exist_ok=True)
         for seed in range(seeds):
@@ -127,11 +122,23 @@ def render(envs, seeds: int, runs: Path, out: Path, log=print) -> list[Path]:
                 target = figures / f"{env}_{name}.png"
                 plot_metrics(folders, target, title=f"{env}: {', '.join(stages)}, seeds 0-{seeds - 1}")
                 written.append(target)
-        index.append(f"- {env} figures: `{env}/figures/`")
     out.mkdir(parents=True, exist_ok=True)
-    (out / "README.md").write_text("\n".join(index) + "\n")
+    (out / "README.md").write_text(index_page(out, seeds))
     log(f"[reproduce] wrote {len(written)} files under {out}")
     return written + [out / "README.md"]
+
+
+def index_page(out: Path, seeds: int) -> str:
+    """OUT/README.md: every env's tables and figures found under OUT, those of envs rendered by an
+    earlier call included (`--envs maze` alone keeps nav1's and nav2's lines)."""
+    index = ["# The paper's MuJoCo study", "",
+             f"Seeds 0-{seeds - 1}; each table cell gives one value per training seed (s0 / s1 / ...).", ""]
+    for env in ENVS:
+        index += [f"- {env} {sweep}: [{sweep}.md]({env}/{sweep}.md)" for sweep in SWEEPS
+                  if (out / env / f"{sweep}.md").exists()]
+        if (out / env / "figures").is_dir():
+            index.append(f"- {env} figures: `{env}/figures/`")
+    return "\n".join(index) + "\n"
 
 
 def first_table(markdown: str) -> list[str]:

@@ -57,3 +57,14 @@ def test_reproduce_runs_the_sweeps_and_renders_the_tables_and_the_docs_section(t
     stamp = sweeps.stat().st_mtime_ns
     assert reproduce.main([*args, "--only", "tables"]) == 0
     assert sweeps.stat().st_mtime_ns == stamp
+
+
+def test_the_index_keeps_the_envs_rendered_by_an_earlier_call(tmp_path):
+    for env, sweep in (("nav1", "perturbation"), ("nav1", "dynamics"), ("maze", "perturbation")):
+        (tmp_path / env / "figures").mkdir(parents=True, exist_ok=True)
+        (tmp_path / env / f"{sweep}.md").write_text("| table |\n")
+    page = reproduce.index_page(tmp_path, seeds=3)
+    assert "- nav1 perturbation: [perturbation.md](nav1/perturbation.md)" in page
+    assert "- nav1 dynamics: [dynamics.md](nav1/dynamics.md)" in page
+    assert "- maze perturbation: [perturbation.md](maze/perturbation.md)" in page
+    assert "nav2" not in page and "maze dynamics" not in page and "Seeds 0-2" in page
