@@ -277,9 +277,10 @@ def plot_metrics(
     fig, axes = plt.subplots(1, len(columns), figsize=(3.6 * len(columns), 3.0), squeeze=False)
     for axis, column in zip(axes[0], columns):
         for run_dir, rows in runs:
-            lanes = sorted({(row.get("seed", 0), row.get("candidate", -1)) for row in rows})
-            for seed, candidate in lanes:
-                lane = [row for row in rows if (row.get("seed", 0), row.get("candidate", -1)) == (seed, candidate)]
+            by_lane: dict[tuple, list] = {}
+            for row in rows:  # one line per training seed and candidate
+                by_lane.setdefault((row.get("seed", 0), row.get("candidate", -1)), []).append(row)
+            for _, lane in sorted(by_lane.items()):
                 points = [(row[x], row[column]) for row in lane if math.isfinite(row[column])]
                 if not points:
                     continue
