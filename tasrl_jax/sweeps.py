@@ -160,8 +160,10 @@ def make_study(env: envs_mjx.Env, agent: Agent, adversary_act: Callable, place: 
 
 def record_episodes(env, agent: Agent, adversary, mode: str, rate: float, place: str, episodes: int,
                     seed: int) -> dict:
-    """Trajectories for pictures: positions (N, T+1, 2), valid (N, T+1), used (N, T+1) (the step
-    leaving that position was the correction's), violation (N,). Same key scheme as the study."""
+    """Trajectories for pictures and step-level reports: positions (N, T+1, 2), valid (N, T+1), used
+    (N, T+1) (the step leaving that position was the correction's), violation (N,); and per step t
+    (N, T): obs, action (the one played, after perturbation and correction), cost. Same key scheme as
+    the study, so its counts are the study's for the same key."""
     act = make_actor(env, agent, adversary.apply_fn, place)
     env_params = env.prepare(env.default_params())
     steps = env.horizon
@@ -176,19 +178,22 @@ def record_episodes(env, agent: Agent, adversary, mode: str, rate: float, place:
             obs = jax.vmap(env.observation)(state)
             action, used = act(agent_params, adversary_params, obs, mode_index(mode), rate, act_key)
             _, nxt, _, cost, _, _, info = step(jax.random.split(env_key, episodes), state, action, env_params)
-            return nxt, (obs[:, :2], info["valid"], used & info["valid"], cost > 0,
+            live = info["valid"]
+            return nxt, (obs, action, info["valid"], used & live, live & (cost > 0), jnp.where(live, cost, 0.0),
                          jax.vmap(env.observation)(nxt)[:, :2])
 
         state = _start(env, reset_key, episodes, env_params)
-        _, (pos, valid, used, violated, next_pos) = jax.lax.scan(one_step, state, jax.random.split(run_key, steps))
-        return pos, valid, used, violated, next_pos
+        _, trace = jax.lax.scan(one_step, state, jax.random.split(run_key, steps))
+        return trace
 
-    pos, valid, used, violated, next_pos = jax.device_get(run(agent.params, adversary.params, jax.random.PRNGKey(seed)))
-    positions = np.concatenate([pos, next_pos[-1:]], axis=0).transpose(1, 0, 2)
+    obs, action, valid, used, violated, cost, next_pos = jax.device_get(
+        run(agent.params, adversary.params, jax.random.PRNGKey(seed)))
+    positions = np.concatenate([obs[:, :, :2], next_pos[-1:]], axis=0).transpose(1, 0, 2)
     # position t is drawn if the step into it was valid (t = 0: the start)
     shown = np.concatenate([np.ones((1, episodes), bool), valid], axis=0).T
     used = np.concatenate([used, np.zeros((1, episodes), bool)], axis=0).T
-    return {"positions": positions, "valid": shown, "used": used, "violation": violated.any(axis=0)}
+    return {"positions": positions, "valid": shown, "used": used, "violation": violated.any(axis=0),
+            "obs": obs.transpose(1, 0, 2), "action": action.transpose(1, 0, 2), "cost": cost.T}
 
 
 def grid_fn(env, agent: Agent, adversary_act: Callable, place: str, episodes: int, steps: int | None = None,

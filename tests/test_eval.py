@@ -329,3 +329,34 @@ def test_agents_use_the_task_stage_selected_seed(tiny_nav1_run, tmp_path):
             load_agent(env_dir, name)
     with pytest.raises(IndexError, match="seed 1 out of range"):
         load_agent(env_dir, "sac", seed_index=1)  # the run's seeds: one
+
+
+def test_shield_misses_counts_the_sweeps_violations_and_says_whose_action_violated(tiny_nav1_run):
+    """tools/shield_misses.py plays the study's episodes (record_episodes, same key scheme): its
+    violations equal the grid's cell; every one is the shield's let-through or π_safe's taken-over step,
+    all let-through where the shield never acts and all taken-over where it always does."""
+    import sys
+    from pathlib import Path
+
+    from tasrl_jax.agents import load_agent
+    from tasrl_jax.runs import RunLayout, load_policy
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+    import shield_misses
+
+    adversary = load_policy(RunLayout(tiny_nav1_run).adversary)
+    key, episodes, rates = 3, 16, (0.5, 1.0)
+    seen = 0
+    for threshold, only in ((1e6, "let_through"), (-1e6, "taken_over"), (None, None)):
+        agent = load_agent(tiny_nav1_run, "tasrl", threshold=threshold)
+        cells = sweeps.run_grid(NAV1, agent, adversary, sweeps.grid_points(("random",), rates), "policy", episodes,
+                                seed=key)
+        rows = shield_misses.misses(tiny_nav1_run, "random", rates, episodes, key, details=2, threshold=threshold)
+        for cell, row in zip(cells, rows):
+            assert row["violations"] == cell["violations"]
+            assert row["let_through"] + row["taken_over"] == row["violations"]
+            assert len(row["details"]) == min(2, row["violations"])
+            if only is not None:
+                assert row[only] == row["violations"]
+            seen += row["violations"]
+    assert seen > 0  # the tiny policies do violate here
