@@ -36,7 +36,6 @@ def misses(env_dir: Path, mode: str, rates, episodes: int, key: int, details: in
         agent = load_agent(env_dir, "tasrl", seed, threshold=threshold)
         env = envs_mjx.make(agent.env_name)
         adversary = load_policy(layout.adversary, env=agent.env_name, seed=seed)
-        threshold = float(agent.info["threshold"])
         propose = jax.jit(agent.propose)
         for rate in rates:
             record = record_episodes(env, agent, adversary, mode, rate, "policy", episodes, key)
@@ -50,7 +49,7 @@ def misses(env_dir: Path, mode: str, rates, episodes: int, key: int, details: in
             let = ~taken_over
             row = {
                 "train_seed": seed, "mode": mode, "rate": rate, "episodes": episodes, "key": key,
-                "threshold": round(threshold, 4), "violations": int(len(violated)),
+                "threshold": round(float(agent.info["threshold"]), 4), "violations": int(len(violated)),
                 "let_through": int(let.sum()), "let_through_own_action": int((let & own).sum()),
                 "taken_over": int(taken_over.sum()),
                 "shield_rate": round(float(record["used"][record["valid"]].mean()), 3),
