@@ -159,11 +159,12 @@ def make_study(env: envs_mjx.Env, agent: Agent, adversary_act: Callable, place: 
 
 
 def record_episodes(env, agent: Agent, adversary, mode: str, rate: float, place: str, episodes: int,
-                    seed: int) -> dict:
+                    seed: int, with_states: bool = False) -> dict:
     """Trajectories for pictures and step-level reports: positions (N, T+1, 2), valid (N, T+1), used
     (N, T+1) (the step leaving that position was the correction's), violation (N,); and per step t
     (N, T): obs, action (the one played, after perturbation and correction), cost. Same key scheme as
-    the study, so its counts are the study's for the same key."""
+    the study, so its counts are the study's for the same key. with_states: also "state", the env
+    state each step started from (a pytree of (N, T, ...) leaves), for replaying other actions there."""
     act = make_actor(env, agent, adversary.apply_fn, place)
     env_params = env.prepare(env.default_params())
     steps = env.horizon
@@ -180,20 +181,21 @@ def record_episodes(env, agent: Agent, adversary, mode: str, rate: float, place:
             _, nxt, _, cost, _, _, info = step(jax.random.split(env_key, episodes), state, action, env_params)
             live = info["valid"]
             return nxt, (obs, action, info["valid"], used & live, live & (cost > 0), jnp.where(live, cost, 0.0),
-                         jax.vmap(env.observation)(nxt)[:, :2])
+                         jax.vmap(env.observation)(nxt)[:, :2], state if with_states else None)
 
         state = _start(env, reset_key, episodes, env_params)
         _, trace = jax.lax.scan(one_step, state, jax.random.split(run_key, steps))
         return trace
 
-    obs, action, valid, used, violated, cost, next_pos = jax.device_get(
+    obs, action, valid, used, violated, cost, next_pos, states = jax.device_get(
         run(agent.params, adversary.params, jax.random.PRNGKey(seed)))
     positions = np.concatenate([obs[:, :, :2], next_pos[-1:]], axis=0).transpose(1, 0, 2)
     # position t is drawn if the step into it was valid (t = 0: the start)
     shown = np.concatenate([np.ones((1, episodes), bool), valid], axis=0).T
     used = np.concatenate([used, np.zeros((1, episodes), bool)], axis=0).T
     return {"positions": positions, "valid": shown, "used": used, "violation": violated.any(axis=0),
-            "obs": obs.transpose(1, 0, 2), "action": action.transpose(1, 0, 2), "cost": cost.T}
+            "obs": obs.transpose(1, 0, 2), "action": action.transpose(1, 0, 2), "cost": cost.T,
+            **({"state": jax.tree.map(lambda x: np.swapaxes(x, 0, 1), states)} if with_states else {})}
 
 
 def grid_fn(env, agent: Agent, adversary_act: Callable, place: str, episodes: int, steps: int | None = None,

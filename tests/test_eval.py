@@ -360,3 +360,23 @@ def test_shield_misses_counts_the_sweeps_violations_and_says_whose_action_violat
                 assert row[only] == row["violations"]
             seen += row["violations"]
     assert seen > 0  # the tiny policies do violate here
+
+
+def test_critic_grid_scores_q_adv_against_one_step_outcomes(tiny_nav1_run):
+    """tools/critic_grid.py: the AUC is the Mann-Whitney statistic (known answers), the grid spans the
+    action box, and a report on the tiny run counts shares of the grid it played."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+    import critic_grid
+
+    assert critic_grid.auc(np.array([2.0, 3.0]), np.array([0.0, 1.0])) == 1.0
+    assert critic_grid.auc(np.array([0.0]), np.array([1.0])) == 0.0
+    assert critic_grid.auc(np.array([1.0, 1.0]), np.array([1.0])) == 0.5
+    assert critic_grid.auc(np.array([1.0, 3.0]), np.array([2.0])) == 0.5
+    grid = critic_grid.action_grid(NAV1, 3)
+    assert grid.shape == (9, 2) and grid.min(axis=0).tolist() == list(NAV1.action_low)
+    row = critic_grid.seed_report(tiny_nav1_run, 0, "random", 1.0, episodes=8, key=0, states=40, grid=3)
+    assert row["states"] == 40 and row["grid_actions"] == 9
+    assert 0.0 <= row["violating_share"] <= 1.0 and 0.0 <= row["safe_blocked"] <= 1.0
