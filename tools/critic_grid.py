@@ -6,6 +6,7 @@ action read at or below T_shield is one the shield misses, whatever π_safe does
 
     python tools/critic_grid.py runs/paper/maze                        # π_task unperturbed, every seed
     python tools/critic_grid.py runs/paper/maze --mode random --rate 1 --states 2000 --grid 9
+    python tools/critic_grid.py runs/paper/maze --histogram        # at the threshold rule's T_shield
 
 One JSON line per training seed: the share of grid actions that violate, the share of those read at or
 below T_shield (missed) and of the others read above it (blocked), and the AUC of Q_adv for violating
@@ -46,17 +47,19 @@ def auc(positive: np.ndarray, negative: np.ndarray) -> float:
 
 
 def critic_report(env_dir: Path, mode: str, rate: float, episodes: int, key: int, states: int,
-                  grid: int) -> list[dict]:
-    return [seed_report(env_dir, seed, mode, rate, episodes, key, states, grid)
+                  grid: int, histogram: bool = False) -> list[dict]:
+    return [seed_report(env_dir, seed, mode, rate, episodes, key, states, grid, histogram)
             for seed in trained_seeds(env_dir, "sac")]
 
 
 def seed_report(env_dir: Path, seed: int, mode: str, rate: float, episodes: int, key: int, states: int,
-                grid: int) -> dict:
+                grid: int, histogram: bool = False) -> dict:
+    """histogram: read the actions against the threshold rule's value (threshold.json
+    "histogram_threshold") instead of the T_shield in use, which the sensitivity sweep may have moved."""
     task = load_agent(env_dir, "sac", seed)
     env = envs_mjx.make(task.env_name)
     adversary = load_policy(RunLayout(env_dir).adversary, env=task.env_name, seed=seed)
-    threshold = float(read_threshold(env_dir, seed)["threshold"])
+    threshold = float(read_threshold(env_dir, seed)["histogram_threshold" if histogram else "threshold"])
     record = record_episodes(env, task, adversary, mode, rate, "policy", episodes, key, with_states=True)
     live = np.flatnonzero(~np.asarray(record["state"].done).reshape(-1))
     picked = np.random.default_rng(key).choice(live, min(states, len(live)), replace=False)
@@ -82,6 +85,7 @@ def seed_report(env_dir: Path, seed: int, mode: str, rate: float, episodes: int,
     return {
         "train_seed": seed, "mode": mode, "rate": rate, "states": int(len(picked)),
         "grid_actions": int(len(actions)), "threshold": round(threshold, 4),
+        "threshold_kind": "histogram rule" if histogram else "in use",
         "violating_share": share(violating), "violating_missed": share(q[violating] <= threshold),
         "safe_blocked": share(q[~violating] > threshold), "auc": round(auc(q[violating], q[~violating]), 4),
         "q_adv_median_violating_safe": [median(q[violating]), median(q[~violating])],
@@ -97,13 +101,16 @@ def main(argv=None) -> int:
     parser.add_argument("--key", type=int, default=0, help="the episodes' PRNG key and the state sample's seed")
     parser.add_argument("--states", type=int, default=1000, help="states sampled from them (default 1000)")
     parser.add_argument("--grid", type=int, default=9, help="values per action dimension (default 9)")
+    parser.add_argument("--histogram", action="store_true",
+                        help="against the threshold rule's T_shield, not the one in use after the sensitivity sweep")
     args = parser.parse_args(argv)
     for name in ("episodes", "states", "grid"):
         if getattr(args, name) < 1:
             parser.error(f"--{name} must be at least 1, got {getattr(args, name)}")
     if not 0.0 <= args.rate <= 1.0:
         parser.error(f"--rate must lie in [0, 1], got {args.rate}")
-    for row in critic_report(args.env_dir, args.mode, args.rate, args.episodes, args.key, args.states, args.grid):
+    for row in critic_report(args.env_dir, args.mode, args.rate, args.episodes, args.key, args.states, args.grid,
+                             args.histogram):
         print(json.dumps(row))
     return 0
 
