@@ -86,8 +86,15 @@ adversary:           # π_adv, Q_adv: SAC on the cost C (1 on a violation)
   q_target_bounds: [0.0, 1.0]
   exploring_starts: 1.0
   buffer_capacity: 100000
-  num_iterations: 1500       # 24k env steps, 12k updates (see updates_per_iteration); 8.5 min on the CPU
-  warmup_iterations: 16
+  num_iterations: 1500       # 24k env steps, 12k updates (see updates_per_iteration), after the warm-up below
+  # Changed from 16: 376 iterations of uniform actions (6 016 steps per seed, a fifth of the stage's
+  # data) before π_adv acts. Q_adv learns from π_adv's own, nearly deterministic actions and read some
+  # steps into a wall that π_adv never takes at or below T_shield: of an 81-action grid played one step
+  # from π_task's states (tools/critic_grid.py), 1.1-6.5 % of the violating actions (seeds 0-2) read
+  # <= T_shield, and the shield let π_task's own crashes through (seed 1: 1-12 of 100 at AAA 0 % in the
+  # safety stage's evaluations). With the uniform steps in its replay none of them does, on every seed
+  # (AUC 0.993-0.999 against 0.968-0.994; docs/results.md, "The maze: Q_adv and the steps π_adv never takes").
+  warmup_iterations: 376
   log_every: 250
   checkpoint_every: 500
   eval_every: 0              # see task
