@@ -44,19 +44,19 @@ def report(env_dir: Path, algo: str, episodes: int, key: int) -> list[dict]:
             "reached_goal": int(reached.sum()), "violated": int(record["violation"].sum()),
             "timed_out": int(timed_out.sum()),
             "ended_otherwise": int(episodes - reached.sum() - record["violation"].sum() - timed_out.sum()),
-            "corrected_share": _rounded(corrected[moves].mean(), 3),
+            "corrected_share": rounded(corrected[moves].mean(), 3),
             "goal_radius": float(getattr(env, "goal_radius", np.nan)),
         }
         if timed_out.any():
-            row["corrected_share_timed_out"] = _rounded(corrected[timed_out][moves[timed_out]].mean(), 3)
-            row["timed_out_end_mean"] = _rounded(last[timed_out].mean(axis=0))
-            row["timed_out_nearest_goal_distance_min_median_max"] = _rounded(
+            row["corrected_share_timed_out"] = rounded(corrected[timed_out][moves[timed_out]].mean(), 3)
+            row["timed_out_end_mean"] = rounded(last[timed_out].mean(axis=0))
+            row["timed_out_nearest_goal_distance_min_median_max"] = rounded(
                 np.percentile(nearest[timed_out], [0, 50, 100]))
         rows.append(row)
     return rows
 
 
-def _rounded(value, digits: int = 2):
+def rounded(value, digits: int = 2):
     """A JSON-ready float, or list of floats, rounded for reading."""
     value = np.asarray(value, np.float64)
     return round(float(value), digits) if value.ndim == 0 else [round(float(v), digits) for v in value]

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import jax
 import numpy as np
+from episode_ends import rounded  # a sibling tool: tools/ is on the path when they run
 
 import envs_mjx
 from tasrl_jax.agents import load_agent, trained_seeds
@@ -55,22 +56,17 @@ def misses(env_dir: Path, mode: str, rates, episodes: int, key: int, details: in
                 "shield_rate": round(float(record["used"][record["valid"]].mean()), 3),
             }
             if let.any():
-                row["let_through_q_adv_min_median_max"] = _rounded(np.percentile(q_adv[let], [0, 50, 100]), 4)
+                row["let_through_q_adv_min_median_max"] = rounded(np.percentile(q_adv[let], [0, 50, 100]), 4)
             if taken_over.any():
-                row["taken_over_q_adv_min_median_max"] = _rounded(np.percentile(q_adv[taken_over], [0, 50, 100]), 4)
+                row["taken_over_q_adv_min_median_max"] = rounded(np.percentile(q_adv[taken_over], [0, 50, 100]), 4)
             if details:
                 row["details"] = [
-                    {"episode": int(n), "step": int(t), "obs": _rounded(o, 4), "action": _rounded(a, 4),
+                    {"episode": int(n), "step": int(t), "obs": rounded(o, 4), "action": rounded(a, 4),
                      "q_adv": round(float(q), 4), "taken_over": bool(u), "own_action": bool(w)}
                     for n, t, o, a, q, u, w in list(zip(violated, step, obs, action, q_adv, taken_over, own))[:details]
                 ]
             rows.append(row)
     return rows
-
-
-def _rounded(value, digits: int = 2):
-    value = np.asarray(value, np.float64)
-    return round(float(value), digits) if value.ndim == 0 else [round(float(v), digits) for v in value]
 
 
 def main(argv=None) -> int:
